@@ -1,0 +1,40 @@
+# bfm: make setup | demo | test | bench | lint
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+GL_PKGS := libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
+
+.PHONY: setup demo test bench lint gl-packages
+
+setup: gl-packages $(VENV)/.installed
+
+# Debian packages for offscreen OpenGL, installed only when missing and when we are root.
+gl-packages:
+	@missing=""; for p in $(GL_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ]; then echo "installing$$missing"; \
+	    (apt-get install -y -q $$missing || (apt-get update -q && apt-get install -y -q $$missing)) >/dev/null; \
+	  else echo "warning: missing Debian packages$$missing (run as root or install them)"; fi; \
+	fi
+
+$(VENV)/.installed: pyproject.toml
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $@
+
+demo: setup
+	$(VENV)/bin/bfm generate --scenario default --out runs/demo/default --overwrite
+	$(VENV)/bin/bfm preview runs/demo/default
+
+test: setup
+	$(PY) -m pytest -q tests
+
+bench: setup
+	$(PY) -m sim.bench --out runs/bench
+
+lint: setup
+	$(VENV)/bin/ruff check sim perception eval tests
+	$(VENV)/bin/ruff format --check sim perception eval tests

@@ -1,0 +1,89 @@
+"""`bfm`: one CLI, one subcommand per verb. Heavy imports happen inside the commands."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--size must be WIDTHxHEIGHT like 640x480, got {text!r}") from None
+    return w, h
+
+
+def cmd_generate(a: argparse.Namespace) -> int:
+    from sim import config
+    from sim.generate import generate
+
+    overrides: dict = {}
+    if a.frames is not None:
+        overrides["frames"] = a.frames
+    if a.size is not None:
+        overrides["camera"] = {"width": a.size[0], "height": a.size[1]}
+    cfg = config.load(a.scenario, overrides)
+    s = generate(cfg, a.out, seed=a.seed, overwrite=a.overwrite, progress=not a.quiet)
+    print(s.line())
+    return 0
+
+
+def cmd_scenarios(a: argparse.Namespace) -> int:
+    from sim import config
+
+    if a.fields:
+        for name, typ, default, doc in config.describe_fields():
+            print(f"{name:34s} {typ:6s} {default!s:22s} {doc}")
+        return 0
+    for name in config.preset_names():
+        s = config.load(name)
+        print(f"{s.name}-v{s.version:<3d} {s.frames:4d} frames  {s.description}")
+    return 0
+
+
+def cmd_preview(a: argparse.Namespace) -> int:
+    from sim.preview import preview
+
+    sheet, video = preview(a.seq, fps=a.fps, video=not a.no_video)
+    print(f"wrote {sheet}" + (f" and {video}" if video else ""))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="bfm", description="battlefield metaverse testbed")
+    sub = p.add_subparsers(dest="verb", required=True)
+    g = sub.add_parser("generate", help="simulate a scenario and write one labelled sequence")
+    g.add_argument("--scenario", required=True, help="preset name (see `bfm scenarios`) or a YAML path")
+    g.add_argument("--out", required=True, help="sequence folder to write")
+    g.add_argument("--frames", type=int, help="number of frames (overrides the scenario)")
+    g.add_argument("--seed", type=int, help="seed (default: the scenario's)")
+    g.add_argument("--size", type=_size, help="image size WxH, e.g. 640x480")
+    g.add_argument("--overwrite", action="store_true", help="replace a sequence already in --out")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.set_defaults(fn=cmd_generate)
+    s = sub.add_parser("scenarios", help="list the scenario presets")
+    s.add_argument("--fields", action="store_true", help="list every scenario field with its default")
+    s.set_defaults(fn=cmd_scenarios)
+    v = sub.add_parser("preview", help="contact sheet PNG and MP4 of a sequence")
+    v.add_argument("seq", help="sequence folder")
+    v.add_argument("--fps", type=float, default=None, help="video frame rate (default: the camera's)")
+    v.add_argument("--no-video", action="store_true", help="only the contact sheet")
+    v.set_defaults(fn=cmd_preview)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from sim.config import ConfigError
+    from sim.format import FormatError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (ConfigError, FormatError, ValueError, RuntimeError, OSError) as e:
+        print(f"bfm {args.verb}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

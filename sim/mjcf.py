@@ -1,0 +1,248 @@
+"""World description -> MuJoCo model. The only module that writes MJCF.
+
+``compile_world(world)`` returns a :class:`Compiled` with the MjModel and the tables ground
+truth needs: for every geom, the instance id it belongs to (0 = static world); for every target,
+its root (mocap) body and the qpos address of each moving part's hinge.
+
+All geoms are visual only (contacts disabled): motion is kinematic, set from sim.motion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+import trimesh
+
+from sim import textures
+from sim.geometry import rot_to_quat
+from sim.units import build_unit, obj_bytes
+from sim.world import World
+
+EXTENT = 100.0  # model.stat.extent: near / far / fog below are relative to it
+ZNEAR_M = 0.2
+ZFAR_M = 1500.0
+CLUTTER_TEX = {
+    "rock": {"woodland": (118, 112, 104), "desert": (168, 140, 104), "urban": (130, 128, 124)},
+    "bark": {"woodland": (84, 66, 46), "desert": (104, 86, 60), "urban": (84, 70, 56)},
+    "leaf": {"woodland": (58, 84, 40), "desert": (110, 116, 70), "urban": (70, 90, 56)},
+    "bush": {"woodland": (66, 92, 44), "desert": (128, 122, 78), "urban": (80, 98, 60)},
+    "wall": {"woodland": (150, 140, 124), "desert": (186, 166, 130), "urban": (160, 156, 148)},
+}
+MATERIALS = {  # shared materials of unit parts: rgba, texture or None, specular
+    "dark": ((0.11, 0.11, 0.10, 1.0), 0.1),
+    "metal": ((0.22, 0.23, 0.22, 1.0), 0.3),
+    "glass": ((0.10, 0.13, 0.16, 1.0), 0.6),
+    "rotor": ((0.12, 0.12, 0.12, 1.0), 0.2),
+}
+
+
+@dataclass
+class Compiled:
+    model: object  # mujoco.MjModel
+    geom_instance: np.ndarray  # (ngeom,) int: target id or 0
+    target_body: dict[int, int]  # target id -> root body id
+    target_mocap: dict[int, int]  # target id -> mocap index
+    target_joints: dict[int, dict[str, int]]  # target id -> part -> qpos address
+    agent_mocap: int
+    cam_ids: tuple[int, int]
+
+
+def _v(a) -> str:
+    return " ".join(f"{float(x):.6g}" for x in np.ravel(a))
+
+
+def _attr(**kw) -> str:
+    return " ".join(f"{k}={quoteattr(str(v))}" for k, v in kw.items())
+
+
+class _Builder:
+    def __init__(self):
+        self.assets: dict[str, bytes] = {}
+        self.asset_xml: list[str] = []
+        self.body_xml: list[str] = []
+
+    def texture_png(self, name: str, img: np.ndarray) -> None:
+        fname = f"{name}.png"
+        self.assets[fname] = textures.png_bytes(img)
+        self.asset_xml.append(f'<texture {_attr(name=name, type="2d", file=fname)}/>')
+
+    def material(self, name: str, texture: str | None = None, rgba=(1, 1, 1, 1), repeat=(1, 1), specular=0.1,
+                 uniform: bool = False) -> None:  # fmt: skip
+        a = dict(name=name, rgba=_v(rgba), specular=f"{specular:g}", shininess="0.1", reflectance="0")
+        if texture:
+            a.update(texture=texture, texrepeat=_v(repeat))
+            if uniform:
+                a["texuniform"] = "true"
+        self.asset_xml.append(f"<material {_attr(**a)}/>")
+
+    def mesh(self, name: str, m: trimesh.Trimesh, uv_scale: float = 3.0) -> None:
+        fname = f"{name}.obj"
+        self.assets[fname] = obj_bytes(m, uv_scale)
+        self.asset_xml.append(f'<mesh {_attr(name=name, file=fname)}/>')
+
+
+def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
+    cfg = world.scenario
+    b = _Builder()
+    seed = world.seed
+    g = world.ground
+    lt = world.lighting
+    # ---- textures and materials
+    b.texture_png("ground", textures.ground(g, seed))
+    tile = 8.0
+    b.material("ground", "ground", repeat=(world.terrain.size_m / tile, world.terrain.size_m / tile), specular=0.05)
+    b.material("plain_ground", "ground", repeat=(400 / tile, 400 / tile), specular=0.05)
+    for kind in ("rock", "bark", "leaf", "bush", "wall"):
+        b.texture_png(f"tex_{kind}", textures.speckle(CLUTTER_TEX[kind][g], seed + len(kind)))
+        b.material(kind, f"tex_{kind}", repeat=(2, 2), uniform=kind in ("wall", "bark"))
+    paints = sorted({t.paint for t in world.targets})
+    for p in paints:
+        img = textures.camouflage(p, seed) if p in textures.CAMO_PALETTES else textures.plain(p, seed)
+        b.texture_png(f"paint_{p}", img)
+        b.material(f"paint_{p}", f"paint_{p}", specular=0.15)
+    for name, (rgba, spec) in MATERIALS.items():
+        b.material(name, rgba=rgba, specular=spec)
+    zen, hor = lt["sky"]
+    b.asset_xml.append(f'<texture {_attr(name="sky", type="skybox", builtin="gradient", rgb1=_v(zen), rgb2=_v(hor), width=256, height=256)}/>')  # fmt: skip
+    # ---- terrain
+    H, hmin, hmax = world.terrain.grid()
+    n = world.terrain.grid_n
+    half = world.terrain.size_m / 2
+    span = max(hmax - hmin, 1e-3)
+    b.asset_xml.append(f'<hfield {_attr(name="terrain", nrow=n, ncol=n, size=_v([half, half, span, 1.0]))}/>')
+    cx, cy = world.terrain.centre
+    body = b.body_xml
+    body.append(f'<geom {_attr(name="terrain", type="hfield", hfield="terrain", pos=_v([cx, cy, hmin]), material="ground")}/>')  # fmt: skip
+    body.append(f'<geom {_attr(name="outer_ground", type="plane", size=_v([3000, 3000, 50]), pos=_v([cx, cy, hmin - 0.3]), material="plain_ground")}/>')  # fmt: skip
+    # ---- lights
+    sun = np.asarray(lt["dir"], float)
+    sun /= np.linalg.norm(sun)
+    body.append(f'<light {_attr(name="sun", directional="true", pos=_v([cx, cy, hmax + 200]), dir=_v(sun), diffuse=_v(lt["diffuse"]), ambient=_v(lt["ambient"]), specular="0.2 0.2 0.2", castshadow="true" if cfg.render.shadows else "false")}/>')  # fmt: skip
+    # ---- clutter (static world: instance 0)
+    for i, c in enumerate(world.clutter):
+        q = _v(rot_to_quat(_rz(c.yaw)))
+        if c.kind == "rock":
+            rng = np.random.default_rng([seed, 101, i])
+            pts = rng.normal(size=(24, 3))
+            pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+            pts *= c.size * rng.uniform(0.75, 1.0, (24, 1))
+            b.mesh(f"rock{i}", trimesh.convex.convex_hull(pts), 1.5)
+            body.append(f'<geom {_attr(type="mesh", mesh=f"rock{i}", pos=_v(c.pos + [0, 0, 0.3 * c.size[2]]), quat=q, material="rock")}/>')  # fmt: skip
+        elif c.kind in ("tree", "conifer"):
+            r, _, h = c.size
+            trunk_h = h * (0.45 if c.kind == "tree" else 0.3)
+            body.append(f'<geom {_attr(type="cylinder", size=_v([0.12 * r, trunk_h / 2]), pos=_v(c.pos + [0, 0, trunk_h / 2]), material="bark")}/>')  # fmt: skip
+            if c.kind == "tree":
+                body.append(f'<geom {_attr(type="ellipsoid", size=_v([r, r * 0.9, (h - trunk_h) * 0.55]), pos=_v(c.pos + [0, 0, trunk_h + (h - trunk_h) * 0.45]), quat=q, material="leaf")}/>')  # fmt: skip
+            else:
+                cone = trimesh.creation.cone(radius=r, height=h - trunk_h * 0.6, sections=10)
+                b.mesh(f"cone{i}", cone, 2.0)
+                body.append(f'<geom {_attr(type="mesh", mesh=f"cone{i}", pos=_v(c.pos + [0, 0, trunk_h * 0.6]), quat=q, material="leaf")}/>')  # fmt: skip
+        elif c.kind == "bush":
+            body.append(f'<geom {_attr(type="ellipsoid", size=_v(c.size), pos=_v(c.pos + [0, 0, 0.45 * c.size[2]]), quat=q, material="bush")}/>')  # fmt: skip
+        elif c.kind == "wall":
+            L, T, Hh = c.size
+            rng = np.random.default_rng([seed, 103, i])
+            k = 3
+            for j in range(k):  # a jagged broken wall: segments of different heights
+                seg_h = Hh * rng.uniform(0.4, 1.0)
+                off = (j - (k - 1) / 2) * L / k
+                p = c.pos + _rz(c.yaw) @ np.array([off, 0, 0]) + [0, 0, seg_h / 2 - 0.2]
+                body.append(f'<geom {_attr(type="box", size=_v([L / k / 2 * 0.97, T, seg_h / 2]), pos=_v(p), quat=q, material="wall")}/>')  # fmt: skip
+    # ---- targets
+    for tg in world.targets:
+        unit = build_unit(tg.unit)
+        tag = f"t{tg.id}"
+        for pname, part in unit.parts.items():
+            for gi, geom in enumerate(part.geoms):
+                b.mesh(f"{tg.unit}_{pname}_{gi}", geom.mesh)
+        body.append(_unit_body(unit, "hull", tg, tag, top=True))
+    # ---- agent and its stereo rig (MuJoCo camera frames)
+    rig = world.rig
+    qc = _v(rot_to_quat(rig.R_body_mjcam))
+    fovy = np.degrees(rig.fovy_rad)
+    p0 = rig.T_body_cam0[:3, 3]
+    p1 = rig.T_body_cam1[:3, 3]
+    body.append(f'<body {_attr(name="agent", mocap="true")}>'
+                f'<camera {_attr(name="cam0", pos=_v(p0), quat=qc, fovy=f"{fovy:.9g}")}/>'
+                f'<camera {_attr(name="cam1", pos=_v(p1), quat=qc, fovy=f"{fovy:.9g}")}/></body>')  # fmt: skip
+    # ---- visual settings
+    haze = world.haze
+    fog_end = np.interp(haze, [0, 1], [4000.0, 180.0])
+    fog_start = fog_end * np.interp(haze, [0, 1], [0.25, 0.0])
+    vis = (f'<visual><global {_attr(offwidth=rig.width, offheight=rig.height)}/>'
+           f'<quality {_attr(offsamples=4 if cfg.render.antialias else 0, shadowsize=2048)}/>'
+           f'<map {_attr(znear=f"{ZNEAR_M / EXTENT:.9g}", zfar=f"{ZFAR_M / EXTENT:.9g}", fogstart=f"{fog_start / EXTENT:.6g}", fogend=f"{fog_end / EXTENT:.6g}")}/>'
+           f'<headlight {_attr(active="1", ambient="0.05 0.05 0.05", diffuse="0.08 0.08 0.08", specular="0 0 0")}/>'
+           f'<rgba {_attr(fog=_v(list(lt["fog"]) + [1.0]), haze=_v(list(lt["fog"]) + [1.0]))}/></visual>')  # fmt: skip
+    xml = (f'<mujoco model="bfm">'
+           f'<compiler angle="radian" autolimits="true"/>'
+           f'<option><flag contact="disable" gravity="disable"/></option>'
+           f'<statistic extent="{EXTENT:g}" center="{cx:.3f} {cy:.3f} 0"/>'
+           f'<default><geom contype="0" conaffinity="0"/></default>'
+           f'{vis}<asset>{"".join(b.asset_xml)}</asset>'
+           f'<worldbody>{"".join(body)}</worldbody></mujoco>')  # fmt: skip
+    return xml, b.assets
+
+
+def _rz(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def _unit_body(unit, pname: str, tg, tag: str, top: bool = False) -> str:
+    part = unit.parts[pname]
+    attrs = {"name": f"{tag}_{pname}"}
+    if top:
+        attrs["mocap"] = "true"
+    else:
+        attrs["pos"] = _v(part.pos)
+    inner = []
+    if part.joint is not None:
+        kind, axis = part.joint
+        inner.append(f'<joint {_attr(name=f"{tag}_{pname}_j", type="hinge", axis=_v(axis), damping="0")}/>')
+    for gi, geom in enumerate(part.geoms):
+        mat = f"paint_{tg.paint}" if geom.material == "paint" else geom.material
+        inner.append(f'<geom {_attr(name=f"{tag}_{pname}_g{gi}", type="mesh", mesh=f"{tg.unit}_{pname}_{gi}", material=mat)}/>')  # fmt: skip
+    for child in part.children:
+        inner.append(_unit_body(unit, child, tg, tag))
+    return f'<body {_attr(**attrs)}>{"".join(inner)}</body>'
+
+
+def compile_world(world: World) -> Compiled:
+    from sim.render import import_mujoco
+
+    mujoco = import_mujoco()
+
+    xml, assets = world_xml(world)
+    model = mujoco.MjModel.from_xml_string(xml, assets)
+    # heights: MuJoCo scales hfield data in [0, 1] by size[2] above the geom's z
+    H, hmin, hmax = world.terrain.grid()
+    span = max(hmax - hmin, 1e-3)
+    model.hfield_data[:] = ((H - hmin) / span).astype(np.float32).ravel()
+    geom_instance = np.zeros(model.ngeom, np.int64)
+    target_body, target_mocap, target_joints = {}, {}, {}
+    for tg in world.targets:
+        tag = f"t{tg.id}"
+        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{tag}_hull")
+        target_body[tg.id] = bid
+        target_mocap[tg.id] = int(model.body_mocapid[bid])
+        joints = {}
+        for pname in build_unit(tg.unit).parts:
+            jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"{tag}_{pname}_j")
+            if jid >= 0:
+                joints[pname] = int(model.jnt_qposadr[jid])
+        target_joints[tg.id] = joints
+    # every geom of a target's body tree carries the target's id
+    root_of = {bid: tid for tid, bid in target_body.items()}
+    for gid in range(model.ngeom):
+        b = int(model.geom_bodyid[gid])
+        while b != 0 and b not in root_of:
+            b = int(model.body_parentid[b])
+        geom_instance[gid] = root_of.get(b, 0)
+    agent = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "agent")
+    cams = (mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "cam0"),
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "cam1"))  # fmt: skip
+    return Compiled(model, geom_instance, target_body, target_mocap, target_joints, int(model.body_mocapid[agent]), cams)

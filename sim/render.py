@@ -1,0 +1,162 @@
+"""Offscreen rendering: colour + planar depth in one pass, and a geom-id pass for instance masks.
+
+Backend: ``MUJOCO_GL`` as set by the user; when unset, EGL if libEGL is present, else OSMesa.
+Without either, :class:`RenderError` says which Debian packages to install. Renderers hold an
+OpenGL context: close them (or use ``with``).
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import os
+
+import numpy as np
+
+GL_HELP = ("no offscreen OpenGL backend: install the Debian packages libegl1 libegl-mesa0 libgl1-mesa-dri "
+           "(EGL, set MUJOCO_GL=egl) or libosmesa6 (set MUJOCO_GL=osmesa); `make setup` does this as root")  # fmt: skip
+
+
+class RenderError(RuntimeError):
+    pass
+
+
+def choose_gl_backend() -> str:
+    """Set MUJOCO_GL (and PYOPENGL_PLATFORM) before mujoco is imported; returns the backend."""
+    gl = os.environ.get("MUJOCO_GL")
+    if not gl:
+        if ctypes.util.find_library("EGL"):
+            gl = "egl"
+        elif ctypes.util.find_library("OSMesa"):
+            gl = "osmesa"
+        else:
+            raise RenderError(GL_HELP)
+        os.environ["MUJOCO_GL"] = gl
+    if gl in ("egl", "osmesa"):
+        os.environ.setdefault("PYOPENGL_PLATFORM", gl)
+    return gl
+
+
+def import_mujoco():
+    """mujoco, imported after the GL backend is chosen (it binds one at import)."""
+    choose_gl_backend()
+    import mujoco
+
+    return mujoco
+
+
+class SceneRenderer:
+    """Renders cameras of one model at a fixed size.
+
+    ``rgb_depth(data, cam)`` -> (uint8 (H, W, 3), float32 planar depth (H, W) in metres, inf where
+    nothing was drawn); ``geom_ids(data, cam)`` -> int32 (H, W) geom id per pixel, -1 for sky.
+    """
+
+    def __init__(self, model, width: int, height: int, shadows: bool = False, fog: bool = True):
+        mujoco = import_mujoco()
+        self._mj = mujoco
+        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+            raise RenderError(f"image {width}x{height} is larger than the offscreen buffer "
+                              f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}")  # fmt: skip
+        self.model = model
+        self.width, self.height = width, height
+        try:
+            self._gl = mujoco.GLContext(width, height)
+            self._gl.make_current()
+        except Exception as e:  # noqa: BLE001 - the backend's own error is kept in the message
+            raise RenderError(f"{GL_HELP} (MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {e})") from None
+        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scene = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom + 100))
+        self._opt = mujoco.MjvOption()
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._shadows = shadows
+        self._fog = fog
+        ext = model.stat.extent
+        self.znear = float(model.vis.map.znear * ext)
+        self.zfar = float(model.vis.map.zfar * ext)
+        self._rgb = np.empty((height, width, 3), np.uint8)
+        self._depth = np.empty((height, width), np.float32)
+
+    def _update(self, data, cam_id: int) -> None:
+        mj = self._mj
+        self._cam.fixedcamid = cam_id
+        mj.mjv_updateScene(self.model, data, self._opt, None, self._cam, mj.mjtCatBit.mjCAT_ALL, self._scene)
+        f = self._scene.flags
+        f[mj.mjtRndFlag.mjRND_SHADOW] = self._shadows
+        f[mj.mjtRndFlag.mjRND_FOG] = self._fog
+        f[mj.mjtRndFlag.mjRND_SKYBOX] = True
+        f[mj.mjtRndFlag.mjRND_SEGMENT] = False
+        f[mj.mjtRndFlag.mjRND_IDCOLOR] = False
+
+    def rgb(self, data, cam_id: int) -> np.ndarray:
+        mj = self._mj
+        self._gl.make_current()
+        self._update(data, cam_id)
+        mj.mjr_render(self._rect, self._scene, self._ctx)
+        mj.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
+        return np.flipud(self._rgb).copy()
+
+    def rgb_depth(self, data, cam_id: int) -> tuple[np.ndarray, np.ndarray]:
+        mj = self._mj
+        self._gl.make_current()
+        self._update(data, cam_id)
+        mj.mjr_render(self._rect, self._scene, self._ctx)
+        mj.mjr_readPixels(self._rgb, self._depth, self._rect, self._ctx)
+        return np.flipud(self._rgb).copy(), np.flipud(self.linear_depth(self._depth))
+
+    def linear_depth(self, zbuf: np.ndarray) -> np.ndarray:
+        """Planar depth (m) from MuJoCo's depth buffer (zero at the far plane); inf at the far plane."""
+        n, f = np.float64(self.znear), np.float64(self.zfar)
+        z = zbuf.astype(np.float64)
+        c = 0.5 * (f + n) / (f - n) - 0.5
+        d = f * n / (f - n)
+        depth = d / (z + c)
+        depth[z <= 0] = np.inf
+        return depth.astype(np.float32)
+
+    def geom_ids(self, data, cam_id: int) -> np.ndarray:
+        mj = self._mj
+        self._gl.make_current()
+        self._update(data, cam_id)
+        f = self._scene.flags
+        f[mj.mjtRndFlag.mjRND_SEGMENT] = True
+        f[mj.mjtRndFlag.mjRND_IDCOLOR] = True
+        f[mj.mjtRndFlag.mjRND_SHADOW] = False
+        f[mj.mjtRndFlag.mjRND_FOG] = False
+        mj.mjr_render(self._rect, self._scene, self._ctx)
+        mj.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
+        seg = self._rgb.astype(np.int64)
+        seg = seg[..., 0] + (seg[..., 1] << 8) + (seg[..., 2] << 16)
+        ng = self._scene.ngeom
+        table = np.full(ng + 2, -1, np.int32)
+        geoms = self._scene.geoms
+        for i in range(ng):
+            g = geoms[i]
+            if g.segid >= 0 and g.objtype == mj.mjtObj.mjOBJ_GEOM:
+                table[g.segid + 1] = g.objid
+        seg = np.clip(seg, 0, ng + 1)  # 0 = nothing drawn
+        return np.flipud(table[seg])
+
+    def close(self) -> None:
+        if getattr(self, "_ctx", None) is not None:
+            self._gl.make_current()
+            self._ctx.free()
+            self._ctx = None
+        if getattr(self, "_gl", None) is not None:
+            self._gl.free()
+            self._gl = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
