@@ -196,7 +196,7 @@ def _convert(value: Any, typ: Any, where: str) -> Any:
 
 def _build(cls: type, data: Any, where: str) -> Any:
     if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a mapping of fields, got {data!r}")
+        raise ConfigError(f"{where or 'scenario'}: expected a mapping of fields, got {data!r}")
     hints = typing.get_type_hints(cls)
     known = {f.name: f for f in fields(cls)}
     unknown = [k for k in data if k not in known]
@@ -204,7 +204,8 @@ def _build(cls: type, data: Any, where: str) -> Any:
         k = unknown[0]
         close = difflib.get_close_matches(str(k), list(known), n=1)
         hint = f" (did you mean '{close[0]}'?)" if close else ""
-        raise ConfigError(f"{where}: unknown field '{k}'{hint}; allowed: {', '.join(known)}")
+        prefix = f"{where}.{k}: " if where else ""
+        raise ConfigError(f"{prefix}unknown field '{k}'{hint}; allowed: {', '.join(known)}")
     kwargs = {}
     for name, f in known.items():
         sub = f"{where}.{name}" if where else name
@@ -232,15 +233,19 @@ def _build(cls: type, data: Any, where: str) -> Any:
     return obj
 
 
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
 def _check(obj: Any, where: str) -> None:
     """Cross-field rules the per-field ranges cannot express."""
     p = f"{where}." if where else ""
     if isinstance(obj, CameraConfig):
-        if len(obj.mount_xyz_m) != 3 or not all(isinstance(x, (int, float)) for x in obj.mount_xyz_m):
+        if len(obj.mount_xyz_m) != 3 or not all(_is_number(x) for x in obj.mount_xyz_m):
             raise ConfigError(f"{p}mount_xyz_m: expected [x, y, z] in metres, got {obj.mount_xyz_m!r}")
     if isinstance(obj, TargetConfig):
         d = obj.distance_m
-        if len(d) != 2 or not all(isinstance(x, (int, float)) for x in d) or not 0 < d[0] <= d[1]:
+        if len(d) != 2 or not all(_is_number(x) for x in d) or not 0 < d[0] <= d[1]:
             raise ConfigError(f"{p}distance_m: expected [min, max] with 0 < min <= max, got {d!r}")
         air = obj.unit in ("hel", "uav")
         if obj.behaviour == "drive" and air:
@@ -294,8 +299,10 @@ def _raw(name_or_path: str, seen: tuple = ()) -> dict:
             allowed = preset_names()
             close = difflib.get_close_matches(name, allowed, n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
-            raise ConfigError(f"unknown scenario '{name_or_path}'{hint}; presets: {', '.join(allowed)}, "
-                              "or give the path of a .yaml file")  # fmt: skip
+            raise ConfigError(
+                f"unknown scenario '{name_or_path}'{hint}; presets: {', '.join(allowed)}, "
+                "or give the path of a .yaml file"
+            )
         if base and ver.isdigit():
             have = _load_yaml(path).get("version", 1)
             if int(ver) != have:
@@ -340,5 +347,3 @@ def describe_fields(cls: type = Scenario, prefix: str = "") -> list[tuple[str, s
         if item is not None:
             out += describe_fields(item, name + "[].")
     return out
-
-

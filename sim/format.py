@@ -64,9 +64,23 @@ CLASSES: dict[int, str] = {
 CLASS_IDS: dict[str, int] = {v: k for k, v in CLASSES.items()}
 
 OBJECTS_COLUMNS = [
-    "frame", "t_ns", "instance_id", "class_id", "x", "y", "z", "qx", "qy", "qz", "qw",
-    "vx", "vy", "vz", "moving", "pixels",
-]  # fmt: skip
+    "frame",
+    "t_ns",
+    "instance_id",
+    "class_id",
+    "x",
+    "y",
+    "z",
+    "qx",
+    "qy",
+    "qz",
+    "qw",
+    "vx",
+    "vy",
+    "vz",
+    "moving",
+    "pixels",
+]
 IMU_COLUMNS = ["t_ns", "wx", "wy", "wz", "ax", "ay", "az"]
 BIAS_COLUMNS = ["t_ns", "bgx", "bgy", "bgz", "bax", "bay", "baz"]
 TARGET_COLUMNS = ["frame", "t_ns", "track_id", "class_id", "x", "y", "z", "vx", "vy", "vz", "moving"]
@@ -79,8 +93,15 @@ FRAME_DIRS = {
     "cam0/instance": "png",
 }
 FLOW_DIRS = {"cam0/flow": "flo", "cam0/flow_valid": "png"}
-REQUIRED_FILES = ["meta.json", "frames.csv", "imu.csv", "gt/cam0.tum", "gt/body.tum", "gt/objects.csv",
-                  "annotations/coco.json"]  # fmt: skip
+REQUIRED_FILES = [
+    "meta.json",
+    "frames.csv",
+    "imu.csv",
+    "gt/cam0.tum",
+    "gt/body.tum",
+    "gt/objects.csv",
+    "annotations/coco.json",
+]
 
 
 class FormatError(ValueError):
@@ -255,8 +276,10 @@ def read_csv(path: Path, columns: list[str], int_columns: set[str] = frozenset()
     for j, c in enumerate(columns):
         col = [r[j] for r in data]
         try:
-            out[c] = np.array([int(x) for x in col] if c in int_columns else [float(x) for x in col],
-                              dtype=np.int64 if c in int_columns else np.float64)  # fmt: skip
+            out[c] = np.array(
+                [int(x) for x in col] if c in int_columns else [float(x) for x in col],
+                dtype=np.int64 if c in int_columns else np.float64,
+            )
         except ValueError as e:
             raise FormatError(f"{path}: column {c}: {e}") from None
         if c not in int_columns and not np.all(np.isfinite(out[c])):
@@ -286,6 +309,8 @@ def dumps_json(obj: Any) -> str:
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
+    if isinstance(o, np.bool_):
+        return bool(o)
     if isinstance(o, np.integer):
         return int(o)
     if isinstance(o, np.floating):
@@ -304,8 +329,22 @@ def read_json(path: Path) -> Any:
 
 
 # --------------------------------------------------------------------------- the sequence
-META_KEYS = ["schema_version", "scenario", "seed", "image_size", "camera_hz", "K", "baseline_m", "T_body_cam0",
-             "T_body_imu", "imu_hz", "imu_noise", "depth_scale_m", "classes", "instances"]  # fmt: skip
+META_KEYS = [
+    "schema_version",
+    "scenario",
+    "seed",
+    "image_size",
+    "camera_hz",
+    "K",
+    "baseline_m",
+    "T_body_cam0",
+    "T_body_imu",
+    "imu_hz",
+    "imu_noise",
+    "depth_scale_m",
+    "classes",
+    "instances",
+]
 
 
 @dataclass(frozen=True)
@@ -333,7 +372,7 @@ def parse_meta(path: Path) -> Meta:
     m = read_json(path)
     if not isinstance(m, dict):
         raise FormatError(f"{path}: expected a JSON object")
-    if m.get("schema_version") != SCHEMA_VERSION:
+    if type(m.get("schema_version")) is not int or m["schema_version"] != SCHEMA_VERSION:
         raise FormatError(
             f"{path}: schema_version {m.get('schema_version')!r}; this reader reads {SCHEMA_VERSION}. "
             "Regenerate the sequence with this version of bfm."
@@ -350,8 +389,19 @@ def parse_meta(path: Path) -> Meta:
         raise FormatError(f"{path}: malformed image_size/K/T_body_*: {e}") from None
     if K.shape != (3, 3) or Tbc.shape != (4, 4) or Tbi.shape != (4, 4):
         raise FormatError(f"{path}: K must be 3x3 and T_body_cam0 / T_body_imu 4x4")
-    return Meta(m, w, h, K, float(m["baseline_m"]), Tbc, Tbi, float(m["camera_hz"]), float(m["imu_hz"]),
-                float(m["depth_scale_m"]), list(m["instances"]))  # fmt: skip
+    return Meta(
+        m,
+        w,
+        h,
+        K,
+        float(m["baseline_m"]),
+        Tbc,
+        Tbi,
+        float(m["camera_hz"]),
+        float(m["imu_hz"]),
+        float(m["depth_scale_m"]),
+        list(m["instances"]),
+    )
 
 
 class Sequence:
@@ -426,8 +476,11 @@ class Sequence:
         return read_csv(self.root / "imu.csv", IMU_COLUMNS, {"t_ns"})
 
     def objects(self) -> dict[str, np.ndarray]:
-        return read_csv(self.root / "gt/objects.csv", OBJECTS_COLUMNS,
-                        {"frame", "t_ns", "instance_id", "class_id", "moving", "pixels"})  # fmt: skip
+        return read_csv(
+            self.root / "gt/objects.csv",
+            OBJECTS_COLUMNS,
+            {"frame", "t_ns", "instance_id", "class_id", "moving", "pixels"},
+        )
 
     def coco(self) -> dict:
         return read_json(self.root / "annotations/coco.json")

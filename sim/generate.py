@@ -17,7 +17,7 @@ import numpy as np
 
 from sim import format as fmt
 from sim.config import Scenario
-from sim.geometry import make_T, rot_to_quat
+from sim.geometry import rot_to_quat
 from sim.groundtruth import coco_annotations, imu_measurements, optical_flow
 from sim.world import World, build_world
 
@@ -36,15 +36,22 @@ class Summary:
     frames: int
     targets: int
     targets_seen: int
-    seconds: float
+    seconds: float  # end to end: world, model, renderer, frames, tables
+    frame_seconds: float = 0.0  # the per-frame loop and the tables alone
+
+    @property
+    def frame_fps(self) -> float:
+        return self.frames / max(self.frame_seconds, 1e-9)
 
     @property
     def fps(self) -> float:
         return self.frames / max(self.seconds, 1e-9)
 
     def line(self) -> str:
-        return (f"wrote {self.out}: {self.frames} frames, {self.targets_seen}/{self.targets} targets seen, "
-                f"{self.seconds:.1f} s, {self.fps:.2f} frames/s")  # fmt: skip
+        return (
+            f"wrote {self.out}: {self.frames} frames, {self.targets_seen}/{self.targets} targets seen, "
+            f"{self.seconds:.1f} s, {self.fps:.2f} frames/s"
+        )
 
 
 def prepare_output(out: Path, overwrite: bool) -> None:
@@ -54,52 +61,25 @@ def prepare_output(out: Path, overwrite: bool) -> None:
     if out.is_dir() and any(out.iterdir()):
         entries = {p.name for p in out.iterdir()}
         if not overwrite:
-            raise OutputError(f"{out} already holds data ({', '.join(sorted(entries)[:5])}); "
-                              "pass --overwrite to replace a sequence there, or choose another --out")  # fmt: skip
+            raise OutputError(
+                f"{out} already holds data ({', '.join(sorted(entries)[:5])}); "
+                "pass --overwrite to replace a sequence there, or choose another --out"
+            )
         foreign = sorted(entries - SEQUENCE_ENTRIES)
         if foreign:
-            raise OutputError(f"{out} holds files that are not part of a sequence ({', '.join(foreign[:5])}); "
-                              "--overwrite only replaces sequences: choose another --out")  # fmt: skip
+            raise OutputError(
+                f"{out} holds files that are not part of a sequence ({', '.join(foreign[:5])}); "
+                "--overwrite only replaces sequences: choose another --out"
+            )
         for name in entries:
             p = out / name
             shutil.rmtree(p) if p.is_dir() else p.unlink()
     out.mkdir(parents=True, exist_ok=True)
 
 
-class _State:
-    """Poses of everything at one instant, set into MuJoCo's data."""
-
-    def __init__(self, world: World, comp, data, t: float):
-        from sim.render import import_mujoco
-
-        mujoco = import_mujoco()
-
-        self.t = t
-        p, R = world.agent.pose(t)
-        self.T_world_body = make_T(R[0], p[0])
-        data.mocap_pos[comp.agent_mocap] = p[0]
-        data.mocap_quat[comp.agent_mocap] = rot_to_quat(R[0])
-        self.targets = {}
-        for tg in world.targets:
-            p, R = tg.motion.pose(t)
-            i = comp.target_mocap[tg.id]
-            data.mocap_pos[i] = p[0]
-            data.mocap_quat[i] = rot_to_quat(R[0])
-            angles = tg.motion.joint_angles(t)
-            for part, adr in comp.target_joints[tg.id].items():
-                data.qpos[adr] = angles.get(part, 0.0)
-            self.targets[tg.id] = (make_T(R[0], p[0]), tg.motion.velocity(t)[0])
-        mujoco.mj_kinematics(comp.model, data)
-        mujoco.mj_camlight(comp.model, data)
-        nb = comp.model.nbody
-        self.body_T = np.zeros((nb, 4, 4))
-        self.body_T[:, :3, :3] = data.xmat.reshape(nb, 3, 3)
-        self.body_T[:, :3, 3] = data.xpos
-        self.body_T[:, 3, 3] = 1.0
-
-
-def generate(cfg: Scenario, out: str | Path, seed: int | None = None, overwrite: bool = False,
-             progress: bool = True) -> Summary:  # fmt: skip
+def generate(
+    cfg: Scenario, out: str | Path, seed: int | None = None, overwrite: bool = False, progress: bool = True
+) -> Summary:
     """Simulate ``cfg`` and write the sequence to ``out``. Returns a Summary."""
     from sim.mjcf import compile_world
     from sim.render import SceneRenderer
@@ -119,7 +99,6 @@ def generate(cfg: Scenario, out: str | Path, seed: int | None = None, overwrite:
     W, H = rig.width, rig.height
     K = rig.K
     n = cfg.frames
-    t_s = world.times
     t_ns = world.t_ns
     T_body_cam0 = rig.T_body_cam0
     class_of = {tg.id: tg.class_id for tg in world.targets}
@@ -130,37 +109,54 @@ def generate(cfg: Scenario, out: str | Path, seed: int | None = None, overwrite:
     jobs = []
     bar = _progress(n, progress)
     renderer = SceneRenderer(comp.model, W, H, shadows=cfg.render.shadows, fog=world.haze > 0)
+    labeller = SceneRenderer(comp.model, W, H, multisample=False)  # ids and depth from one exact pass
     try:
         prev = None
+        t_loop = time.perf_counter()
+        snap = world.sample()
         for i in range(n):
-            st = _State(world, comp, data, float(t_s[i]))
-            T_wc0 = st.T_world_body @ T_body_cam0
-            rgb0, depth_f = renderer.rgb_depth(data, comp.cam_ids[0])
-            geom = renderer.geom_ids(data, comp.cam_ids[0])
+            body_T = comp.pose(data, snap, i)
+            T_wb = snap.T_world_body[i]
+            T_wc0 = T_wb @ T_body_cam0
+            rgb0 = renderer.rgb(data, comp.cam_ids[0])
             rgb1 = renderer.rgb(data, comp.cam_ids[1])
+            geom, depth_f = labeller.geom_ids_depth(data, comp.cam_ids[0])
             body = np.where(geom >= 0, comp.model.geom_bodyid[np.maximum(geom, 0)], -1)
             inst = np.where(geom >= 0, comp.geom_instance[np.maximum(geom, 0)], 0).astype(np.uint16)
             depth_q = fmt.encode_depth(depth_f, rig.max_range_m, ds)
             depth_m = fmt.decode_depth(depth_q, ds)
-            jobs += [pool.submit(fmt.write_png, out / "cam0/rgb" / fmt.frame_name(i, "png"), rgb0),
-                     pool.submit(fmt.write_png, out / "cam1/rgb" / fmt.frame_name(i, "png"), rgb1),
-                     pool.submit(fmt.write_png, out / "cam0/depth" / fmt.frame_name(i, "png"), depth_q),
-                     pool.submit(fmt.write_png, out / "cam0/instance" / fmt.frame_name(i, "png"), inst)]  # fmt: skip
+            jobs += [
+                pool.submit(fmt.write_png, out / "cam0/rgb" / fmt.frame_name(i, "png"), rgb0),
+                pool.submit(fmt.write_png, out / "cam1/rgb" / fmt.frame_name(i, "png"), rgb1),
+                pool.submit(fmt.write_png, out / "cam0/depth" / fmt.frame_name(i, "png"), depth_q),
+                pool.submit(fmt.write_png, out / "cam0/instance" / fmt.frame_name(i, "png"), inst),
+            ]
             if prev is not None:
-                _write_flow(pool, jobs, out, i - 1, prev, depth_m, T_wc0, st.body_T, K)
+                _write_flow(pool, jobs, out, i - 1, prev, depth_m, T_wc0, body_T, K)
             ids, counts = np.unique(inst[inst > 0], return_counts=True)
             pix = dict(zip(ids.tolist(), counts.tolist(), strict=True))
             seen.update(k for k, c in pix.items() if c > 0)
             for tg in world.targets:
-                T, v = st.targets[tg.id]
+                T, v = snap.targets[tg.id][0][i], snap.targets[tg.id][1][i]
                 q = rot_to_quat(T[:3, :3])
                 speed = float(np.linalg.norm(v))
-                obj_rows.append([i, int(t_ns[i]), tg.id, tg.class_id, *_fmt(T[:3, 3]), *_fmt([q[1], q[2], q[3], q[0]]),
-                                 *_fmt(v), int(speed > MOVING_SPEED_MPS), pix.get(tg.id, 0)])  # fmt: skip
+                obj_rows.append(
+                    [
+                        i,
+                        int(t_ns[i]),
+                        tg.id,
+                        tg.class_id,
+                        *_fmt(T[:3, 3]),
+                        *_fmt([q[1], q[2], q[3], q[0]]),
+                        *_fmt(v),
+                        int(speed > MOVING_SPEED_MPS),
+                        pix.get(tg.id, 0),
+                    ]
+                )
             annotations += coco_annotations(inst, i, class_of, len(annotations) + 1)
             cam_T.append(T_wc0)
-            body_T_list.append(st.T_world_body)
-            prev = (depth_m, depth_f, body, T_wc0, st.body_T)
+            body_T_list.append(T_wb)
+            prev = (depth_m, depth_f, body, T_wc0, body_T)
             bar(i + 1)
             if len(jobs) > 64:  # surface write errors early and keep the queue short
                 for j in [j for j in jobs if j.done()]:
@@ -170,12 +166,11 @@ def generate(cfg: Scenario, out: str | Path, seed: int | None = None, overwrite:
             j.result()
     finally:
         renderer.close()
+        labeller.close()
         pool.shutdown(wait=True)
     _write_tables(out, world, t_ns, np.array(cam_T), np.array(body_T_list), obj_rows, annotations, seed)
-    secs = time.perf_counter() - t_start
-    if progress:
-        sys.stderr.write("\n")
-    return Summary(out, n, len(world.targets), len(seen), secs)
+    now = time.perf_counter()
+    return Summary(out, n, len(world.targets), len(seen), now - t_start, now - t_loop)
 
 
 def _fmt(x) -> list[str]:
@@ -202,14 +197,25 @@ def _write_tables(out: Path, world: World, t_ns, cam_T, body_T, obj_rows, annota
     imu_ns = np.rint(k * (1e9 / cfg.imu.hz)).astype(np.int64) + int(t_ns[0])
     rng = np.random.default_rng([seed, 2])
     gyro, acc, bg, ba = imu_measurements(world.agent, imu_ns / 1e9, cfg.imu, rng)
-    fmt.write_csv(out / "imu.csv", fmt.IMU_COLUMNS,
-                  [[int(t), *(f"{x:.9g}" for x in g), *(f"{x:.9g}" for x in a)] for t, g, a in zip(imu_ns, gyro, acc)])  # fmt: skip
-    fmt.write_csv(out / "gt/imu_bias.csv", fmt.BIAS_COLUMNS,
-                  [[int(t), *(f"{x:.9g}" for x in g), *(f"{x:.9g}" for x in a)] for t, g, a in zip(imu_ns, bg, ba)])  # fmt: skip
+    fmt.write_csv(
+        out / "imu.csv",
+        fmt.IMU_COLUMNS,
+        [
+            [int(t), *(f"{x:.9g}" for x in g), *(f"{x:.9g}" for x in a)]
+            for t, g, a in zip(imu_ns, gyro, acc, strict=True)
+        ],
+    )
+    fmt.write_csv(
+        out / "gt/imu_bias.csv",
+        fmt.BIAS_COLUMNS,
+        [[int(t), *(f"{x:.9g}" for x in g), *(f"{x:.9g}" for x in a)] for t, g, a in zip(imu_ns, bg, ba, strict=True)],
+    )
     coco = {
         "info": {"description": f"bfm sequence, scenario {cfg.name}-v{cfg.version}, seed {seed}"},
-        "images": [{"id": i, "file_name": f"cam0/rgb/{fmt.frame_name(i, 'png')}", "width": rig.width,
-                    "height": rig.height} for i in range(cfg.frames)],  # fmt: skip
+        "images": [
+            {"id": i, "file_name": f"cam0/rgb/{fmt.frame_name(i, 'png')}", "width": rig.width, "height": rig.height}
+            for i in range(cfg.frames)
+        ],
         "categories": [{"id": k, "name": v, "supercategory": "combat unit"} for k, v in fmt.CLASSES.items()],
         "annotations": annotations,
     }
@@ -245,8 +251,18 @@ def _write_tables(out: Path, world: World, t_ns, cam_T, body_T, obj_rows, annota
         "gravity_mps2": 9.81,
         "depth_scale_m": fmt.DEPTH_SCALE_M,
         "classes": {str(k): v for k, v in fmt.CLASSES.items()},
-        "instances": [{"id": tg.id, "class_id": tg.class_id, "name": tg.name, "camouflaged": tg.camouflaged,
-                       "unit": tg.unit, "behaviour": tg.behaviour, "paint": tg.paint} for tg in world.targets],  # fmt: skip
+        "instances": [
+            {
+                "id": tg.id,
+                "class_id": tg.class_id,
+                "name": tg.name,
+                "camouflaged": tg.camouflaged,
+                "unit": tg.unit,
+                "behaviour": tg.behaviour,
+                "paint": tg.paint,
+            }
+            for tg in world.targets
+        ],
         "lighting": world.lighting["name"],
         "haze": world.haze,
     }

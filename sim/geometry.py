@@ -96,16 +96,24 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     th = np.arctan2(s, c)
     scale = np.where(s > 1e-12, th / np.maximum(s, 1e-300), 1.0)
     out = v * scale[..., None]
-    # near pi the antisymmetric part vanishes: take the axis from the symmetric part
-    near_pi = (s < 1e-6) & (c < 0)
+    # near pi the antisymmetric part (sin(th) * axis) is tiny and imprecise: take the axis from
+    # the symmetric part, sym(R) = cos(th) I + (1 - cos(th)) a a^T, and its sign from the
+    # antisymmetric part
+    near_pi = (s < 1e-2) & (c < 0)
     if np.any(near_pi):
         flat_R = R.reshape(-1, 3, 3)
         flat_out = out.reshape(-1, 3)
+        flat_v = v.reshape(-1, 3)
+        flat_th = np.broadcast_to(th, near_pi.shape).reshape(-1)
+        flat_c = np.broadcast_to(c, near_pi.shape).reshape(-1)
         for i in np.flatnonzero(near_pi.reshape(-1)):
-            B = 0.5 * (flat_R[i] + np.eye(3))
-            k = int(np.argmax(np.diag(B)))
-            axis = B[:, k] / np.sqrt(max(B[k, k], 1e-300))
-            flat_out[i] = np.pi * axis / np.linalg.norm(axis)
+            A = (0.5 * (flat_R[i] + flat_R[i].T) - flat_c[i] * np.eye(3)) / (1.0 - flat_c[i])  # a a^T
+            k = int(np.argmax(np.diag(A)))
+            axis = A[:, k] / np.sqrt(max(A[k, k], 1e-300))
+            axis /= np.linalg.norm(axis)
+            if axis @ flat_v[i] < 0:
+                axis = -axis
+            flat_out[i] = flat_th[i] * axis
         out = flat_out.reshape(out.shape)
     return out
 

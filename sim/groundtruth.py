@@ -8,8 +8,11 @@ inside the image, in front of the camera, and is not hidden at t+1 (depth test).
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from sim.geometry import GRAVITY_W, inv_T
 
@@ -17,9 +20,25 @@ OCCLUSION_REL_TOL = 0.02  # a point is hidden when it lies this much (relative) 
 OCCLUSION_ABS_TOL_M = 0.05
 
 
-def optical_flow(depth_m: np.ndarray, body: np.ndarray, K: np.ndarray, T_world_cam_t: np.ndarray,
-                 T_world_cam_t1: np.ndarray, body_T_t: np.ndarray, body_T_t1: np.ndarray,
-                 depth_t1_m: np.ndarray, surface_depth_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+@functools.lru_cache(maxsize=4)
+def _rays(W: int, H: int, fx: float, fy: float, cx: float, cy: float):
+    """Flattened pixel coordinates and normalised rays (x/z, y/z) of a W x H image, float32."""
+    u = np.tile(np.arange(W, dtype=np.float32), H)
+    v = np.repeat(np.arange(H, dtype=np.float32), W)
+    return u, v, (u - np.float32(cx)) / np.float32(fx), (v - np.float32(cy)) / np.float32(fy)
+
+
+def optical_flow(
+    depth_m: np.ndarray,
+    body: np.ndarray,
+    K: np.ndarray,
+    T_world_cam_t: np.ndarray,
+    T_world_cam_t1: np.ndarray,
+    body_T_t: np.ndarray,
+    body_T_t1: np.ndarray,
+    depth_t1_m: np.ndarray,
+    surface_depth_m: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Forward flow t -> t+1 of the left camera and its validity.
 
     depth_m:        (H, W) planar depth at t in metres, 0 where unknown (sky / beyond range).
@@ -33,64 +52,73 @@ def optical_flow(depth_m: np.ndarray, body: np.ndarray, K: np.ndarray, T_world_c
     points at infinity (camera rotation only) and are never valid.
     """
     H, W = depth_m.shape
-    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    z = depth_m.astype(np.float64)
+    u, v, rx, ry = _rays(W, H, float(fx), float(fy), float(cx), float(cy))
+    z = depth_m.reshape(-1).astype(np.float32)
+    b = body.reshape(-1)
     known = z > 0
     if surface_depth_m is not None:
-        extra = (~known) & (body >= 0) & np.isfinite(surface_depth_m) & (surface_depth_m > 0)
-        z = np.where(extra, surface_depth_m, z)
+        sd = surface_depth_m.reshape(-1)
+        extra = (~known) & (b >= 0) & np.isfinite(sd) & (sd > 0)
+        z = np.where(extra, sd, z).astype(np.float32)
+        has_point = known | extra
     else:
-        extra = np.zeros_like(known)
-    has_point = known | extra
-    flow = np.zeros((H, W, 2), np.float64)
-    valid = np.zeros((H, W), bool)
+        has_point = known
+    flow = np.zeros((H * W, 2), np.float32)
+    valid = np.zeros(H * W, bool)
+    d1 = depth_t1_m.reshape(-1)
+    d1 = np.where(d1 > 0, d1, np.inf).astype(np.float32)
     T_c1_w = inv_T(T_world_cam_t1)
-    # rays: (x, y, 1) in camera t
-    rx, ry = (u - cx) / fx, (v - cy) / fy
-    # points at infinity (sky): rotation only
-    R_rel = T_c1_w[:3, :3] @ T_world_cam_t[:3, :3]
-    d = np.stack([rx, ry, np.ones_like(rx)], -1) @ R_rel.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        flow[..., 0] = fx * d[..., 0] / d[..., 2] + cx - u
-        flow[..., 1] = fy * d[..., 1] / d[..., 2] + cy - v
-    bad = ~np.isfinite(flow).all(-1)
-    flow[bad] = 0.0
-    # points with depth: the rigid motion of their body
-    b = np.where(has_point, np.maximum(body, 0), -1)
-    moving_bodies = [k for k in np.unique(b[b > 0]) if not np.allclose(body_T_t[k], body_T_t1[k], atol=0, rtol=0)]
-    groups = [(np.eye(4), has_point & ~np.isin(b, moving_bodies))]
-    for k in moving_bodies:
-        groups.append((body_T_t1[k] @ inv_T(body_T_t[k]), b == k))
-    for M, sel in groups:
-        if not sel.any():
-            continue
-        zs = z[sel]
-        Pc = np.stack([rx[sel] * zs, ry[sel] * zs, zs], -1)
-        A = T_c1_w @ M @ T_world_cam_t  # camera t -> camera t+1 for points on this body
-        P1 = Pc @ A[:3, :3].T + A[:3, 3]
-        z1 = P1[:, 2]
-        ok = z1 > 1e-6
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u1 = np.where(ok, fx * P1[:, 0] / z1 + cx, np.nan)
-            v1 = np.where(ok, fy * P1[:, 1] / z1 + cy, np.nan)
-        fu, fv = u1 - u[sel], v1 - v[sel]
+
+    def moved(idx: np.ndarray, A: np.ndarray, zz: np.ndarray | None) -> None:
+        """Flow of pixels idx under the camera-t -> camera-t+1 map A (points at infinity if zz is None)."""
+        R, t = A[:3, :3].astype(np.float32), A[:3, 3].astype(np.float32)
+        x, y = rx[idx], ry[idx]
+        X = R[0, 0] * x + R[0, 1] * y + R[0, 2]
+        Y = R[1, 0] * x + R[1, 1] * y + R[1, 2]
+        Z = R[2, 0] * x + R[2, 1] * y + R[2, 2]
+        if zz is not None:
+            X, Y, Z = X * zz + t[0], Y * zz + t[1], Z * zz + t[2]
+        ok = Z > 1e-6
+        Zs = np.where(ok, Z, 1.0)
+        u1 = fx * X / Zs + cx
+        v1 = fy * Y / Zs + cy
+        flow[idx, 0] = np.where(ok, u1 - u[idx], 0.0)
+        flow[idx, 1] = np.where(ok, v1 - v[idx], 0.0)
+        if zz is None:
+            return
         inside = ok & (u1 > -0.5) & (u1 < W - 0.5) & (v1 > -0.5) & (v1 < H - 0.5)
-        iu = np.clip(np.rint(np.nan_to_num(u1)), 0, W - 1).astype(np.int64)
-        iv = np.clip(np.rint(np.nan_to_num(v1)), 0, H - 1).astype(np.int64)
-        d1 = depth_t1_m[iv, iu].astype(np.float64)
-        d1 = np.where(d1 > 0, d1, np.inf)
-        visible = inside & (z1 <= d1 * (1 + OCCLUSION_REL_TOL) + OCCLUSION_ABS_TOL_M)
-        fu = np.where(ok, fu, 0.0)
-        fv = np.where(ok, fv, 0.0)
-        flow[sel, 0] = fu
-        flow[sel, 1] = fv
-        valid[sel] = visible & known[sel]
-    return flow.astype(np.float32), valid
+        iu = np.clip(np.rint(u1), 0, W - 1).astype(np.int64)
+        iv = np.clip(np.rint(v1), 0, H - 1).astype(np.int64)
+        tol = d1[iv * W + iu] * np.float32(1 + OCCLUSION_REL_TOL) + np.float32(OCCLUSION_ABS_TOL_M)
+        valid[idx] = inside & (Z <= tol) & known[idx]
+
+    # points at infinity (sky): camera rotation only
+    R_rel = np.eye(4)
+    R_rel[:3, :3] = T_c1_w[:3, :3] @ T_world_cam_t[:3, :3]
+    sky = np.flatnonzero(~has_point)
+    if len(sky):
+        moved(sky, R_rel, None)
+    # points with depth: the rigid motion of their body (static world unless the body moved)
+    bodies = np.where(has_point, np.maximum(b, 0), 0)
+    present = np.unique(bodies[has_point])
+    moving = [k for k in present if k > 0 and not np.array_equal(body_T_t[k], body_T_t1[k])]
+    lut = np.zeros(len(body_T_t), np.int32)
+    for g, k in enumerate(moving, 1):
+        lut[k] = g
+    group = np.where(has_point, lut[bodies], -1)
+    for g in range(len(moving) + 1):
+        idx = np.flatnonzero(group == g)
+        if not len(idx):
+            continue
+        M = np.eye(4) if g == 0 else body_T_t1[moving[g - 1]] @ inv_T(body_T_t[moving[g - 1]])
+        moved(idx, T_c1_w @ M @ T_world_cam_t, z[idx])
+    return flow.reshape(H, W, 2), valid.reshape(H, W)
 
 
-def imu_measurements(motion, t_s: np.ndarray, noise, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray,
-                                                                                       np.ndarray, np.ndarray]:  # fmt: skip
+def imu_measurements(
+    motion, t_s: np.ndarray, noise, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Gyro (rad/s) and accelerometer (specific force, m/s^2) in the IMU (= body) frame at t_s.
 
     Truth: gyro = body angular rate; accel = R_world_body^T (a_world - g_world). Noise (sim
@@ -106,9 +134,11 @@ def imu_measurements(motion, t_s: np.ndarray, noise, rng: np.random.Generator) -
     n = len(t_s)
     dt = float(np.median(np.diff(t_s))) if n > 1 else 1.0
     bg = rng.normal(0.0, noise.gyro_bias_init, 3) + np.cumsum(
-        np.vstack([np.zeros(3), rng.normal(0.0, noise.gyro_bias_random_walk * np.sqrt(dt), (n - 1, 3))]), axis=0)
+        np.vstack([np.zeros(3), rng.normal(0.0, noise.gyro_bias_random_walk * np.sqrt(dt), (n - 1, 3))]), axis=0
+    )
     ba = rng.normal(0.0, noise.accel_bias_init, 3) + np.cumsum(
-        np.vstack([np.zeros(3), rng.normal(0.0, noise.accel_bias_random_walk * np.sqrt(dt), (n - 1, 3))]), axis=0)
+        np.vstack([np.zeros(3), rng.normal(0.0, noise.accel_bias_random_walk * np.sqrt(dt), (n - 1, 3))]), axis=0
+    )
     gyro = w + bg + rng.normal(0.0, noise.gyro_noise_density / np.sqrt(dt), (n, 3))
     acc = f + ba + rng.normal(0.0, noise.accel_noise_density / np.sqrt(dt), (n, 3))
     return gyro, acc, bg, ba
@@ -129,38 +159,44 @@ def mask_polygons(mask: np.ndarray, x_off: int = 0, y_off: int = 0) -> list[list
     """
     s = CONTOUR_UPSAMPLE
     _, binary = cv2.threshold(mask.astype(np.uint8), 0, 1, cv2.THRESH_BINARY)
-    up = np.kron(binary, np.ones((s, s), np.uint8))
+    up = np.kron(np.pad(binary, 1), np.ones((s, s), np.uint8))  # a zero border: contours close
     contours, _ = cv2.findContours(up, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     polys = []
     for c in contours:
         if len(c) < 3:
             continue
-        xy = (c.reshape(-1, 2).astype(float) + 0.5) / s + [x_off, y_off]
+        xy = (c.reshape(-1, 2).astype(float) + 0.5) / s - 1 + np.array([x_off, y_off])
         polys.append(np.round(xy, 3).reshape(-1).tolist())
     return polys
 
 
-def coco_annotations(instance: np.ndarray, frame: int, class_of: dict[int, int], start_id: int,
-                     min_pixels: int = 100) -> list[dict]:  # fmt: skip
+def coco_annotations(
+    instance: np.ndarray, frame: int, class_of: dict[int, int], start_id: int, min_pixels: int = 100
+) -> list[dict]:
     """COCO annotations of one instance image by contours (paper 3.1): per instance of at least
     ``min_pixels`` visible pixels, binarise its mask, cv2.findContours (outer contours), one
     polygon per contour with 3+ points; bbox [x, y, w, h] and area (pixel count) from the mask."""
     out = []
-    ids, counts = np.unique(instance[instance > 0], return_counts=True)
-    for iid, cnt in zip(ids.tolist(), counts.tolist(), strict=True):
-        if cnt < min_pixels:
-            continue
-        mask = (instance == iid).astype(np.uint8)
-        ys, xs = np.nonzero(mask)
-        x0, y0 = int(xs.min()), int(ys.min())
-        polys = mask_polygons(mask[max(y0 - 1, 0):ys.max() + 2, max(x0 - 1, 0):xs.max() + 2],
-                              max(x0 - 1, 0), max(y0 - 1, 0))  # fmt: skip
+    counts = np.bincount(instance.reshape(-1), minlength=1)
+    boxes = ndimage.find_objects(instance)  # slice of label k at index k-1
+    for iid in np.flatnonzero(counts[1:] >= min_pixels) + 1:
+        iid, cnt = int(iid), int(counts[iid])
+        ys, xs = boxes[iid - 1]
+        y0, x0 = ys.start, xs.start
+        mask = (instance[ys, xs] == iid).astype(np.uint8)
+        polys = mask_polygons(mask, x0, y0)
         if not polys:
             continue
-        out.append({
-            "id": start_id + len(out), "image_id": int(frame), "category_id": int(class_of[iid]),
-            "segmentation": polys, "area": float(cnt),
-            "bbox": [x0, y0, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1], "iscrowd": 0,
-            "instance_id": int(iid),
-        })  # fmt: skip
+        out.append(
+            {
+                "id": start_id + len(out),
+                "image_id": int(frame),
+                "category_id": int(class_of[iid]),
+                "segmentation": polys,
+                "area": float(cnt),
+                "bbox": [x0, y0, xs.stop - x0, ys.stop - y0],
+                "iscrowd": 0,
+                "instance_id": int(iid),
+            }
+        )
     return out

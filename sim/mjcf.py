@@ -48,6 +48,30 @@ class Compiled:
     agent_mocap: int
     cam_ids: tuple[int, int]
 
+    def pose(self, data, snap, i: int) -> np.ndarray:
+        """Set snapshot ``i`` of a :class:`sim.world.Snapshots` into MjData; return the world pose
+        of every body (nbody, 4, 4) after forward kinematics."""
+        from sim.render import import_mujoco
+
+        mujoco = import_mujoco()
+        T = snap.T_world_body[i]
+        data.mocap_pos[self.agent_mocap] = T[:3, 3]
+        data.mocap_quat[self.agent_mocap] = rot_to_quat(T[:3, :3])
+        for tid, (Tt, _, angles) in snap.targets.items():
+            k = self.target_mocap[tid]
+            data.mocap_pos[k] = Tt[i, :3, 3]
+            data.mocap_quat[k] = rot_to_quat(Tt[i, :3, :3])
+            for part, adr in self.target_joints[tid].items():
+                data.qpos[adr] = angles[part][i] if part in angles else 0.0
+        mujoco.mj_kinematics(self.model, data)
+        mujoco.mj_camlight(self.model, data)
+        nb = self.model.nbody
+        body_T = np.zeros((nb, 4, 4))
+        body_T[:, :3, :3] = data.xmat.reshape(nb, 3, 3)
+        body_T[:, :3, 3] = data.xpos
+        body_T[:, 3, 3] = 1.0
+        return body_T
+
 
 def _v(a) -> str:
     return " ".join(f"{float(x):.6g}" for x in np.ravel(a))
@@ -55,6 +79,11 @@ def _v(a) -> str:
 
 def _attr(**kw) -> str:
     return " ".join(f"{k}={quoteattr(str(v))}" for k, v in kw.items())
+
+
+def _tag(element: str, /, **kw) -> str:
+    """An empty MJCF element, e.g. _tag("geom", type="box", size="1 1 1")."""
+    return f"<{element} {_attr(**kw)}/>"
 
 
 class _Builder:
@@ -66,21 +95,28 @@ class _Builder:
     def texture_png(self, name: str, img: np.ndarray) -> None:
         fname = f"{name}.png"
         self.assets[fname] = textures.png_bytes(img)
-        self.asset_xml.append(f'<texture {_attr(name=name, type="2d", file=fname)}/>')
+        self.asset_xml.append(_tag("texture", name=name, type="2d", file=fname))
 
-    def material(self, name: str, texture: str | None = None, rgba=(1, 1, 1, 1), repeat=(1, 1), specular=0.1,
-                 uniform: bool = False) -> None:  # fmt: skip
+    def material(
+        self,
+        name: str,
+        texture: str | None = None,
+        rgba=(1, 1, 1, 1),
+        repeat=(1, 1),
+        specular=0.1,
+        uniform: bool = False,
+    ) -> None:
         a = dict(name=name, rgba=_v(rgba), specular=f"{specular:g}", shininess="0.1", reflectance="0")
         if texture:
             a.update(texture=texture, texrepeat=_v(repeat))
             if uniform:
                 a["texuniform"] = "true"
-        self.asset_xml.append(f"<material {_attr(**a)}/>")
+        self.asset_xml.append(_tag("material", **a))
 
     def mesh(self, name: str, m: trimesh.Trimesh, uv_scale: float = 3.0) -> None:
         fname = f"{name}.obj"
         self.assets[fname] = obj_bytes(m, uv_scale)
-        self.asset_xml.append(f'<mesh {_attr(name=name, file=fname)}/>')
+        self.asset_xml.append(_tag("mesh", name=name, file=fname))
 
 
 def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
@@ -105,21 +141,48 @@ def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
     for name, (rgba, spec) in MATERIALS.items():
         b.material(name, rgba=rgba, specular=spec)
     zen, hor = lt["sky"]
-    b.asset_xml.append(f'<texture {_attr(name="sky", type="skybox", builtin="gradient", rgb1=_v(zen), rgb2=_v(hor), width=256, height=256)}/>')  # fmt: skip
+    b.asset_xml.append(
+        _tag(
+            "texture", name="sky", type="skybox", builtin="gradient", rgb1=_v(zen), rgb2=_v(hor), width=256, height=256
+        )
+    )
     # ---- terrain
     H, hmin, hmax = world.terrain.grid()
     n = world.terrain.grid_n
     half = world.terrain.size_m / 2
     span = max(hmax - hmin, 1e-3)
-    b.asset_xml.append(f'<hfield {_attr(name="terrain", nrow=n, ncol=n, size=_v([half, half, span, 1.0]))}/>')
+    b.asset_xml.append(_tag("hfield", name="terrain", nrow=n, ncol=n, size=_v([half, half, span, 1.0])))
     cx, cy = world.terrain.centre
     body = b.body_xml
-    body.append(f'<geom {_attr(name="terrain", type="hfield", hfield="terrain", pos=_v([cx, cy, hmin]), material="ground")}/>')  # fmt: skip
-    body.append(f'<geom {_attr(name="outer_ground", type="plane", size=_v([3000, 3000, 50]), pos=_v([cx, cy, hmin - 0.3]), material="plain_ground")}/>')  # fmt: skip
+    body.append(
+        _tag("geom", name="terrain", type="hfield", hfield="terrain", pos=_v([cx, cy, hmin]), material="ground")
+    )
+    body.append(
+        _tag(
+            "geom",
+            name="outer_ground",
+            type="plane",
+            size=_v([3000, 3000, 50]),
+            pos=_v([cx, cy, hmin - 0.3]),
+            material="plain_ground",
+        )
+    )
     # ---- lights
     sun = np.asarray(lt["dir"], float)
     sun /= np.linalg.norm(sun)
-    body.append(f'<light {_attr(name="sun", directional="true", pos=_v([cx, cy, hmax + 200]), dir=_v(sun), diffuse=_v(lt["diffuse"]), ambient=_v(lt["ambient"]), specular="0.2 0.2 0.2", castshadow="true" if cfg.render.shadows else "false")}/>')  # fmt: skip
+    body.append(
+        _tag(
+            "light",
+            name="sun",
+            directional="true",
+            pos=_v([cx, cy, hmax + 200]),
+            dir=_v(sun),
+            diffuse=_v(lt["diffuse"]),
+            ambient=_v(lt["ambient"]),
+            specular="0.2 0.2 0.2",
+            castshadow="true" if cfg.render.shadows else "false",
+        )
+    )
     # ---- clutter (static world: instance 0)
     for i, c in enumerate(world.clutter):
         q = _v(rot_to_quat(_rz(c.yaw)))
@@ -129,19 +192,63 @@ def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
             pts /= np.linalg.norm(pts, axis=1, keepdims=True)
             pts *= c.size * rng.uniform(0.75, 1.0, (24, 1))
             b.mesh(f"rock{i}", trimesh.convex.convex_hull(pts), 1.5)
-            body.append(f'<geom {_attr(type="mesh", mesh=f"rock{i}", pos=_v(c.pos + [0, 0, 0.3 * c.size[2]]), quat=q, material="rock")}/>')  # fmt: skip
+            body.append(
+                _tag(
+                    "geom",
+                    type="mesh",
+                    mesh=f"rock{i}",
+                    pos=_v(c.pos + [0, 0, 0.3 * c.size[2]]),
+                    quat=q,
+                    material="rock",
+                )
+            )
         elif c.kind in ("tree", "conifer"):
             r, _, h = c.size
             trunk_h = h * (0.45 if c.kind == "tree" else 0.3)
-            body.append(f'<geom {_attr(type="cylinder", size=_v([0.12 * r, trunk_h / 2]), pos=_v(c.pos + [0, 0, trunk_h / 2]), material="bark")}/>')  # fmt: skip
+            body.append(
+                _tag(
+                    "geom",
+                    type="cylinder",
+                    size=_v([0.12 * r, trunk_h / 2]),
+                    pos=_v(c.pos + [0, 0, trunk_h / 2]),
+                    material="bark",
+                )
+            )
             if c.kind == "tree":
-                body.append(f'<geom {_attr(type="ellipsoid", size=_v([r, r * 0.9, (h - trunk_h) * 0.55]), pos=_v(c.pos + [0, 0, trunk_h + (h - trunk_h) * 0.45]), quat=q, material="leaf")}/>')  # fmt: skip
+                body.append(
+                    _tag(
+                        "geom",
+                        type="ellipsoid",
+                        size=_v([r, r * 0.9, (h - trunk_h) * 0.55]),
+                        pos=_v(c.pos + [0, 0, trunk_h + (h - trunk_h) * 0.45]),
+                        quat=q,
+                        material="leaf",
+                    )
+                )
             else:
                 cone = trimesh.creation.cone(radius=r, height=h - trunk_h * 0.6, sections=10)
                 b.mesh(f"cone{i}", cone, 2.0)
-                body.append(f'<geom {_attr(type="mesh", mesh=f"cone{i}", pos=_v(c.pos + [0, 0, trunk_h * 0.6]), quat=q, material="leaf")}/>')  # fmt: skip
+                body.append(
+                    _tag(
+                        "geom",
+                        type="mesh",
+                        mesh=f"cone{i}",
+                        pos=_v(c.pos + [0, 0, trunk_h * 0.6]),
+                        quat=q,
+                        material="leaf",
+                    )
+                )
         elif c.kind == "bush":
-            body.append(f'<geom {_attr(type="ellipsoid", size=_v(c.size), pos=_v(c.pos + [0, 0, 0.45 * c.size[2]]), quat=q, material="bush")}/>')  # fmt: skip
+            body.append(
+                _tag(
+                    "geom",
+                    type="ellipsoid",
+                    size=_v(c.size),
+                    pos=_v(c.pos + [0, 0, 0.45 * c.size[2]]),
+                    quat=q,
+                    material="bush",
+                )
+            )
         elif c.kind == "wall":
             L, T, Hh = c.size
             rng = np.random.default_rng([seed, 103, i])
@@ -150,7 +257,16 @@ def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
                 seg_h = Hh * rng.uniform(0.4, 1.0)
                 off = (j - (k - 1) / 2) * L / k
                 p = c.pos + _rz(c.yaw) @ np.array([off, 0, 0]) + [0, 0, seg_h / 2 - 0.2]
-                body.append(f'<geom {_attr(type="box", size=_v([L / k / 2 * 0.97, T, seg_h / 2]), pos=_v(p), quat=q, material="wall")}/>')  # fmt: skip
+                body.append(
+                    _tag(
+                        "geom",
+                        type="box",
+                        size=_v([L / k / 2 * 0.97, T, seg_h / 2]),
+                        pos=_v(p),
+                        quat=q,
+                        material="wall",
+                    )
+                )
     # ---- targets
     for tg in world.targets:
         unit = build_unit(tg.unit)
@@ -165,25 +281,32 @@ def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
     fovy = np.degrees(rig.fovy_rad)
     p0 = rig.T_body_cam0[:3, 3]
     p1 = rig.T_body_cam1[:3, 3]
-    body.append(f'<body {_attr(name="agent", mocap="true")}>'
-                f'<camera {_attr(name="cam0", pos=_v(p0), quat=qc, fovy=f"{fovy:.9g}")}/>'
-                f'<camera {_attr(name="cam1", pos=_v(p1), quat=qc, fovy=f"{fovy:.9g}")}/></body>')  # fmt: skip
+    cams = [_tag("camera", name=f"cam{k}", pos=_v(p), quat=qc, fovy=f"{fovy:.9g}") for k, p in enumerate((p0, p1))]
+    body.append(f"<body {_attr(name='agent', mocap='true')}>{''.join(cams)}</body>")
     # ---- visual settings
     haze = world.haze
     fog_end = np.interp(haze, [0, 1], [4000.0, 180.0])
     fog_start = fog_end * np.interp(haze, [0, 1], [0.25, 0.0])
-    vis = (f'<visual><global {_attr(offwidth=rig.width, offheight=rig.height)}/>'
-           f'<quality {_attr(offsamples=4 if cfg.render.antialias else 0, shadowsize=2048)}/>'
-           f'<map {_attr(znear=f"{ZNEAR_M / EXTENT:.9g}", zfar=f"{ZFAR_M / EXTENT:.9g}", fogstart=f"{fog_start / EXTENT:.6g}", fogend=f"{fog_end / EXTENT:.6g}")}/>'
-           f'<headlight {_attr(active="1", ambient="0.05 0.05 0.05", diffuse="0.08 0.08 0.08", specular="0 0 0")}/>'
-           f'<rgba {_attr(fog=_v(list(lt["fog"]) + [1.0]), haze=_v(list(lt["fog"]) + [1.0]))}/></visual>')  # fmt: skip
-    xml = (f'<mujoco model="bfm">'
-           f'<compiler angle="radian" autolimits="true"/>'
-           f'<option><flag contact="disable" gravity="disable"/></option>'
-           f'<statistic extent="{EXTENT:g}" center="{cx:.3f} {cy:.3f} 0"/>'
-           f'<default><geom contype="0" conaffinity="0"/></default>'
-           f'{vis}<asset>{"".join(b.asset_xml)}</asset>'
-           f'<worldbody>{"".join(body)}</worldbody></mujoco>')  # fmt: skip
+    fog = _v(list(lt["fog"]) + [1.0])
+    vis = "".join([
+        "<visual>",
+        _tag("global", offwidth=rig.width, offheight=rig.height),
+        _tag("quality", offsamples=4 if cfg.render.antialias else 0, shadowsize=2048),
+        _tag("map", znear=f"{ZNEAR_M / EXTENT:.9g}", zfar=f"{ZFAR_M / EXTENT:.9g}",
+             fogstart=f"{fog_start / EXTENT:.6g}", fogend=f"{fog_end / EXTENT:.6g}"),
+        _tag("headlight", active="1", ambient="0.05 0.05 0.05", diffuse="0.08 0.08 0.08", specular="0 0 0"),
+        _tag("rgba", fog=fog, haze=fog),
+        "</visual>",
+    ])  # fmt: skip
+    xml = (
+        f'<mujoco model="bfm">'
+        f'<compiler angle="radian" autolimits="true"/>'
+        f'<option><flag contact="disable" gravity="disable"/></option>'
+        f'<statistic extent="{EXTENT:g}" center="{cx:.3f} {cy:.3f} 0"/>'
+        f'<default><geom contype="0" conaffinity="0"/></default>'
+        f"{vis}<asset>{''.join(b.asset_xml)}</asset>"
+        f"<worldbody>{''.join(body)}</worldbody></mujoco>"
+    )
     return xml, b.assets
 
 
@@ -202,13 +325,15 @@ def _unit_body(unit, pname: str, tg, tag: str, top: bool = False) -> str:
     inner = []
     if part.joint is not None:
         kind, axis = part.joint
-        inner.append(f'<joint {_attr(name=f"{tag}_{pname}_j", type="hinge", axis=_v(axis), damping="0")}/>')
+        inner.append(_tag("joint", name=f"{tag}_{pname}_j", type="hinge", axis=_v(axis), damping="0"))
     for gi, geom in enumerate(part.geoms):
         mat = f"paint_{tg.paint}" if geom.material == "paint" else geom.material
-        inner.append(f'<geom {_attr(name=f"{tag}_{pname}_g{gi}", type="mesh", mesh=f"{tg.unit}_{pname}_{gi}", material=mat)}/>')  # fmt: skip
+        inner.append(
+            _tag("geom", name=f"{tag}_{pname}_g{gi}", type="mesh", mesh=f"{tg.unit}_{pname}_{gi}", material=mat)
+        )
     for child in part.children:
         inner.append(_unit_body(unit, child, tg, tag))
-    return f'<body {_attr(**attrs)}>{"".join(inner)}</body>'
+    return f"<body {_attr(**attrs)}>{''.join(inner)}</body>"
 
 
 def compile_world(world: World) -> Compiled:
@@ -243,6 +368,10 @@ def compile_world(world: World) -> Compiled:
             b = int(model.body_parentid[b])
         geom_instance[gid] = root_of.get(b, 0)
     agent = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "agent")
-    cams = (mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "cam0"),
-            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "cam1"))  # fmt: skip
-    return Compiled(model, geom_instance, target_body, target_mocap, target_joints, int(model.body_mocapid[agent]), cams)
+    cams = (
+        mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "cam0"),
+        mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "cam1"),
+    )
+    return Compiled(
+        model, geom_instance, target_body, target_mocap, target_joints, int(model.body_mocapid[agent]), cams
+    )

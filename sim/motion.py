@@ -175,8 +175,16 @@ def integrate_planar(t: np.ndarray, speed: np.ndarray, yaw_rate: np.ndarray, xy0
     return np.column_stack([x, y]), yaw
 
 
-def path_motion_samples(t: np.ndarray, anchor, direction: float, speed: float, t_anchor: float,
-                        weave_amp: float, weave_len: float, phase: float):  # fmt: skip
+def path_motion_samples(
+    t: np.ndarray,
+    anchor,
+    direction: float,
+    speed: float,
+    t_anchor: float,
+    weave_amp: float,
+    weave_len: float,
+    phase: float,
+):
     """Samples (xy, yaw) of a vehicle passing ``anchor`` at ``t_anchor`` with ``speed`` along a
     gently weaving line of heading ``direction``."""
     s = speed * (t - t_anchor)

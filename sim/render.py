@@ -12,8 +12,10 @@ import os
 
 import numpy as np
 
-GL_HELP = ("no offscreen OpenGL backend: install the Debian packages libegl1 libegl-mesa0 libgl1-mesa-dri "
-           "(EGL, set MUJOCO_GL=egl) or libosmesa6 (set MUJOCO_GL=osmesa); `make setup` does this as root")  # fmt: skip
+GL_HELP = (
+    "no offscreen OpenGL backend: install the Debian packages libegl1 libegl-mesa0 libgl1-mesa-dri "
+    "(EGL, set MUJOCO_GL=egl) or libosmesa6 (set MUJOCO_GL=osmesa); `make setup` does this as root"
+)
 
 
 class RenderError(RuntimeError):
@@ -51,12 +53,18 @@ class SceneRenderer:
     nothing was drawn); ``geom_ids(data, cam)`` -> int32 (H, W) geom id per pixel, -1 for sky.
     """
 
-    def __init__(self, model, width: int, height: int, shadows: bool = False, fog: bool = True):
+    def __init__(
+        self, model, width: int, height: int, shadows: bool = False, fog: bool = True, multisample: bool | None = None
+    ):
+        """multisample: None = the model's setting; False = a single-sample buffer (exact ids and
+        depth per pixel, and cheaper: label passes use it)."""
         mujoco = import_mujoco()
         self._mj = mujoco
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
-            raise RenderError(f"image {width}x{height} is larger than the offscreen buffer "
-                              f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}")  # fmt: skip
+            raise RenderError(
+                f"image {width}x{height} is larger than the offscreen buffer "
+                f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}"
+            )
         self.model = model
         self.width, self.height = width, height
         try:
@@ -64,7 +72,13 @@ class SceneRenderer:
             self._gl.make_current()
         except Exception as e:  # noqa: BLE001 - the backend's own error is kept in the message
             raise RenderError(f"{GL_HELP} (MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {e})") from None
-        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        samples = model.vis.quality.offsamples
+        if multisample is False:
+            model.vis.quality.offsamples = 0
+        try:
+            self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        finally:
+            model.vis.quality.offsamples = samples
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
         self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._scene = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom + 100))
@@ -118,6 +132,11 @@ class SceneRenderer:
         return depth.astype(np.float32)
 
     def geom_ids(self, data, cam_id: int) -> np.ndarray:
+        return self.geom_ids_depth(data, cam_id, with_depth=False)[0]
+
+    def geom_ids_depth(self, data, cam_id: int, with_depth: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Geom id per pixel (int32 (H, W), -1 = nothing drawn) and, from the same pass, planar
+        depth (float32 (H, W) metres, inf = nothing drawn)."""
         mj = self._mj
         self._gl.make_current()
         self._update(data, cam_id)
@@ -127,7 +146,7 @@ class SceneRenderer:
         f[mj.mjtRndFlag.mjRND_SHADOW] = False
         f[mj.mjtRndFlag.mjRND_FOG] = False
         mj.mjr_render(self._rect, self._scene, self._ctx)
-        mj.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
+        mj.mjr_readPixels(self._rgb, self._depth if with_depth else None, self._rect, self._ctx)
         seg = self._rgb.astype(np.int64)
         seg = seg[..., 0] + (seg[..., 1] << 8) + (seg[..., 2] << 16)
         ng = self._scene.ngeom
@@ -138,7 +157,8 @@ class SceneRenderer:
             if g.segid >= 0 and g.objtype == mj.mjtObj.mjOBJ_GEOM:
                 table[g.segid + 1] = g.objid
         seg = np.clip(seg, 0, ng + 1)  # 0 = nothing drawn
-        return np.flipud(table[seg])
+        ids = np.flipud(table[seg])
+        return ids, (np.flipud(self.linear_depth(self._depth)) if with_depth else None)
 
     def close(self) -> None:
         if getattr(self, "_ctx", None) is not None:

@@ -26,17 +26,25 @@ class Terrain:
     def random(rng: np.random.Generator, centre, size_m: float, relief_m: float, cell_m: float = 4.0) -> Terrain:
         k = max(4, int(size_m / 25))
         half = size_m / 2
-        hills = np.column_stack([
-            rng.uniform(-half, half, k) + centre[0],
-            rng.uniform(-half, half, k) + centre[1],
-            rng.uniform(18.0, 70.0, k),
-            rng.uniform(-0.5, 1.0, k) * relief_m,
-        ])  # fmt: skip
+        hills = np.column_stack(
+            [
+                rng.uniform(-half, half, k) + centre[0],
+                rng.uniform(-half, half, k) + centre[1],
+                rng.uniform(18.0, 70.0, k),
+                rng.uniform(-0.5, 1.0, k) * relief_m,
+            ]
+        )
         s = 3
         ang = rng.uniform(0, np.pi, s)
         wl = rng.uniform(60.0, 180.0, s)
-        swells = np.column_stack([np.cos(ang) * 2 * np.pi / wl, np.sin(ang) * 2 * np.pi / wl,
-                                  rng.uniform(0, 2 * np.pi, s), rng.uniform(0.05, 0.15, s) * relief_m])  # fmt: skip
+        swells = np.column_stack(
+            [
+                np.cos(ang) * 2 * np.pi / wl,
+                np.sin(ang) * 2 * np.pi / wl,
+                rng.uniform(0, 2 * np.pi, s),
+                rng.uniform(0.05, 0.15, s) * relief_m,
+            ]
+        )
         return Terrain(np.asarray(centre, float), float(size_m), hills, swells, cell_m)
 
     def height(self, x, y) -> np.ndarray:

@@ -19,21 +19,51 @@ from sim.motion import JointMotion, Motion, dense_grid, integrate_planar, path_m
 from sim.terrain import Terrain
 from sim.units import build_unit
 
-DISPLAY = {"apc": "APC", "apc_camo": "APC", "tank": "Tank", "tank_camo": "Tank", "ml": "ML", "hel": "Hel",
-           "uav": "UAV", "jeep": "Jeep", "mrapv": "MRAPV", "truck": "Truck"}  # fmt: skip
+DISPLAY = {
+    "apc": "APC",
+    "apc_camo": "APC",
+    "tank": "Tank",
+    "tank_camo": "Tank",
+    "ml": "ML",
+    "hel": "Hel",
+    "uav": "UAV",
+    "jeep": "Jeep",
+    "mrapv": "MRAPV",
+    "truck": "Truck",
+}
 PAINT_FOR_GROUND = {"woodland": "olive", "desert": "sand", "urban": "grey"}
 
 LIGHTING_PRESETS = {
     # sun direction (towards the ground), diffuse, ambient, sky colours (zenith, horizon), fog colour
-    "noon": dict(dir=(0.25, 0.15, -1.0), diffuse=(0.75, 0.74, 0.70), ambient=(0.42, 0.42, 0.44),
-                 sky=((0.40, 0.58, 0.86), (0.82, 0.87, 0.93)), fog=(0.78, 0.82, 0.88)),
-    "low_sun": dict(dir=(0.9, 0.35, -0.32), diffuse=(0.80, 0.70, 0.55), ambient=(0.36, 0.34, 0.34),
-                    sky=((0.38, 0.52, 0.78), (0.95, 0.80, 0.62)), fog=(0.88, 0.80, 0.70)),
-    "dusk": dict(dir=(-0.9, 0.4, -0.12), diffuse=(0.45, 0.32, 0.24), ambient=(0.22, 0.22, 0.28),
-                 sky=((0.16, 0.18, 0.34), (0.72, 0.46, 0.36)), fog=(0.42, 0.36, 0.40)),
-    "overcast": dict(dir=(0.1, 0.2, -1.0), diffuse=(0.30, 0.30, 0.30), ambient=(0.58, 0.58, 0.60),
-                     sky=((0.62, 0.64, 0.67), (0.80, 0.81, 0.82)), fog=(0.74, 0.75, 0.77)),
-}  # fmt: skip
+    "noon": dict(
+        dir=(0.25, 0.15, -1.0),
+        diffuse=(0.75, 0.74, 0.70),
+        ambient=(0.42, 0.42, 0.44),
+        sky=((0.40, 0.58, 0.86), (0.82, 0.87, 0.93)),
+        fog=(0.78, 0.82, 0.88),
+    ),
+    "low_sun": dict(
+        dir=(0.9, 0.35, -0.32),
+        diffuse=(0.80, 0.70, 0.55),
+        ambient=(0.36, 0.34, 0.34),
+        sky=((0.38, 0.52, 0.78), (0.95, 0.80, 0.62)),
+        fog=(0.88, 0.80, 0.70),
+    ),
+    "dusk": dict(
+        dir=(-0.9, 0.4, -0.12),
+        diffuse=(0.45, 0.32, 0.24),
+        ambient=(0.22, 0.22, 0.28),
+        sky=((0.16, 0.18, 0.34), (0.72, 0.46, 0.36)),
+        fog=(0.42, 0.36, 0.40),
+    ),
+    "overcast": dict(
+        dir=(0.1, 0.2, -1.0),
+        diffuse=(0.30, 0.30, 0.30),
+        ambient=(0.58, 0.58, 0.60),
+        sky=((0.62, 0.64, 0.67), (0.80, 0.81, 0.82)),
+        fog=(0.74, 0.75, 0.77),
+    ),
+}
 SAMPLE_DT = 0.005  # spline knot spacing of every trajectory, s
 
 
@@ -95,6 +125,25 @@ class World:
     def t_ns(self) -> np.ndarray:
         return np.rint(self.times * 1e9).astype(np.int64)
 
+    def sample(self, times: np.ndarray | None = None) -> Snapshots:
+        """Poses, velocities and joint angles of everything at the given times (default: frames)."""
+        t = self.times if times is None else np.atleast_1d(np.asarray(times, float))
+        targets = {}
+        for tg in self.targets:
+            angles = {j.part: j.angle(t) for j in tg.motion.joints}
+            targets[tg.id] = (tg.motion.T(t), tg.motion.velocity(t), angles)
+        return Snapshots(t, self.agent.T(t), targets)
+
+
+@dataclass
+class Snapshots:
+    """The world sampled at times t (N,): T_world_body of the agent (N, 4, 4) and, per target id,
+    (T_world_target (N, 4, 4), velocity in world (N, 3) m/s, {part: angle (N,) rad})."""
+
+    t: np.ndarray
+    T_world_body: np.ndarray
+    targets: dict[int, tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]]
+
 
 def make_rig(cfg: Scenario, yaw_deg: float = 0.0) -> Rig:
     c = cfg.camera
@@ -109,13 +158,16 @@ def make_rig(cfg: Scenario, yaw_deg: float = 0.0) -> Rig:
     return Rig(c.width, c.height, fovy, K, c.baseline_m, T, c.max_range_m)
 
 
-def _agent_motion(cfg: Scenario, rng: np.random.Generator, terrain: Terrain | None, t_end: float,
-                  orbit_radius: float) -> Motion:  # fmt: skip
+def _agent_motion(
+    cfg: Scenario, rng: np.random.Generator, terrain: Terrain | None, t_end: float, orbit_radius: float
+) -> Motion:
     a = cfg.agent
     t = dense_grid(-2.0, t_end + 2.0, SAMPLE_DT)
     p1, p2 = rng.uniform(6, 14, 2)
     f1, f2 = rng.uniform(0, 2 * np.pi, 2)
-    speed = a.speed_mps * (1 + a.speed_variation * 0.5 * (np.sin(2 * np.pi * t / p1 + f1) + np.sin(2 * np.pi * t / p2 + f2)))
+    speed = a.speed_mps * (
+        1 + a.speed_variation * 0.5 * (np.sin(2 * np.pi * t / p1 + f1) + np.sin(2 * np.pi * t / p2 + f2))
+    )
     speed = np.maximum(speed, 0.2 * a.speed_mps)
     wander = np.radians(4.0) * np.sin(2 * np.pi * t / rng.uniform(8, 16) + rng.uniform(0, 2 * np.pi))
     yaw_rate = wander
@@ -123,8 +175,13 @@ def _agent_motion(cfg: Scenario, rng: np.random.Generator, terrain: Terrain | No
         yaw_rate = yaw_rate + speed / orbit_radius
     turns = [(tr.t_s, np.radians(tr.yaw_rate_dps), tr.duration_s) for tr in a.turns]
     for _ in range(a.random_turns):
-        turns.append((rng.uniform(0.1, 0.9) * t_end, np.radians(rng.uniform(60, 180)) * rng.choice([-1, 1]),
-                      rng.uniform(0.5, 1.5)))  # fmt: skip
+        turns.append(
+            (
+                rng.uniform(0.1, 0.9) * t_end,
+                np.radians(rng.uniform(60, 180)) * rng.choice([-1, 1]),
+                rng.uniform(0.5, 1.5),
+            )
+        )
     for t0, rate, dur in turns:
         yaw_rate = yaw_rate + rate * smooth_bump((t - t0) / dur)
     yaw0 = rng.uniform(-np.pi, np.pi)
@@ -136,15 +193,40 @@ def _agent_motion(cfg: Scenario, rng: np.random.Generator, terrain: Terrain | No
     if a.vibration_deg > 0:
         amp = np.radians(a.vibration_deg)
         # two slow and two faster rocking modes in roll and pitch (0.5-2 Hz)
-        vib = tuple((amp * rng.uniform(0.5, 1.0) * (0.6 if i >= 2 else 1.0), rng.uniform(0.5, 1.0) * (2.0 if i >= 2 else 1.0),
-                     rng.uniform(0, 2 * np.pi), ax) for i, ax in enumerate((0, 1, 0, 1)))  # fmt: skip
+        vib = tuple(
+            (
+                amp * rng.uniform(0.5, 1.0) * (0.6 if i >= 2 else 1.0),
+                rng.uniform(0.5, 1.0) * (2.0 if i >= 2 else 1.0),
+                rng.uniform(0, 2 * np.pi),
+                ax,
+            )
+            for i, ax in enumerate((0, 1, 0, 1))
+        )
     mode = "ground" if a.kind == "ground" else "air"
-    return Motion(mode, t, xy, yaw, terrain, ride_height=0.9 if mode == "ground" else a.altitude_m,
-                  vibration=vib if mode == "ground" else tuple(v for v in vib[:2]), pitch_bias=0.0)  # fmt: skip
+    return Motion(
+        mode,
+        t,
+        xy,
+        yaw,
+        terrain,
+        ride_height=0.9 if mode == "ground" else a.altitude_m,
+        vibration=vib if mode == "ground" else tuple(v for v in vib[:2]),
+        pitch_bias=0.0,
+    )
 
 
-def _target_motion(tc: TargetConfig, k: int, rng: np.random.Generator, terrain: Terrain, agent: Motion,
-                   rig_yaw: float, hfov: float, t_end: float, maneuvers: bool, group: dict) -> Motion:  # fmt: skip
+def _target_motion(
+    tc: TargetConfig,
+    k: int,
+    rng: np.random.Generator,
+    terrain: Terrain,
+    agent: Motion,
+    rig_yaw: float,
+    hfov: float,
+    t_end: float,
+    maneuvers: bool,
+    group: dict,
+) -> Motion:
     unit = build_unit(tc.unit)
     t = dense_grid(-2.0, t_end + 2.0, SAMPLE_DT)
     if k == 0 or tc.behaviour not in ("drive", "fly"):
@@ -165,15 +247,38 @@ def _target_motion(tc: TargetConfig, k: int, rng: np.random.Generator, terrain: 
         gap = max(unit.extents[0] + 8.0, 15.0)
         t_anchor = group["t_app"] + k * gap / max(tc.speed_mps, 0.1)  # a column: each one passes later
         weave = (6.0 if maneuvers else 2.0) if ground_mode else 8.0
-        xy, yaw = path_motion_samples(t, group["anchor"], group["direction"], tc.speed_mps, t_anchor,
-                                      weave, 90.0 if ground_mode else 150.0, group["phase"])  # fmt: skip
+        xy, yaw = path_motion_samples(
+            t,
+            group["anchor"],
+            group["direction"],
+            tc.speed_mps,
+            t_anchor,
+            weave,
+            90.0 if ground_mode else 150.0,
+            group["phase"],
+        )
         if ground_mode:
-            mot = Motion("ground", t, xy, yaw, terrain, ride_height=unit.ride_height,
-                         vibration=((np.radians(0.5), rng.uniform(1.0, 2.0), rng.uniform(0, 6.3), 1),))  # fmt: skip
+            mot = Motion(
+                "ground",
+                t,
+                xy,
+                yaw,
+                terrain,
+                ride_height=unit.ride_height,
+                vibration=((np.radians(0.5), rng.uniform(1.0, 2.0), rng.uniform(0, 6.3), 1),),
+            )
         else:
             ref = float(terrain.height(*group["anchor"]))
-            mot = Motion("air", t, xy, yaw, terrain, ride_height=tc.altitude_m + unit.ride_height, ref_z=ref,
-                         pitch_bias=np.radians(4.0) if tc.unit == "hel" else 0.0)  # fmt: skip
+            mot = Motion(
+                "air",
+                t,
+                xy,
+                yaw,
+                terrain,
+                ride_height=tc.altitude_m + unit.ride_height,
+                ref_z=ref,
+                pitch_bias=np.radians(4.0) if tc.unit == "hel" else 0.0,
+            )
     else:
         xy = group["anchor"] if k == 0 else group["anchor"] + rng.uniform(-14, 14, 2)
         yaw = rng.uniform(-np.pi, np.pi)
@@ -184,18 +289,36 @@ def _target_motion(tc: TargetConfig, k: int, rng: np.random.Generator, terrain: 
             mot = Motion.fixed([xy[0], xy[1], z], rpy_to_rot(0.0, 0.0, yaw), terrain)
     moving = tc.behaviour in ("drive", "fly")
     if tc.unit in ("tank", "tank_camo") and (not moving or maneuvers):
-        joints.append(JointMotion("turret", offset=rng.uniform(-0.5, 0.5), amp=np.radians(rng.uniform(40, 90)),
-                                  period=rng.uniform(8, 14), phase=rng.uniform(0, 6.3)))  # fmt: skip
-        joints.append(JointMotion("gun", offset=np.radians(3), amp=np.radians(4), period=rng.uniform(5, 9),
-                                  phase=rng.uniform(0, 6.3)))  # fmt: skip
+        joints.append(
+            JointMotion(
+                "turret",
+                offset=rng.uniform(-0.5, 0.5),
+                amp=np.radians(rng.uniform(40, 90)),
+                period=rng.uniform(8, 14),
+                phase=rng.uniform(0, 6.3),
+            )
+        )
+        joints.append(
+            JointMotion(
+                "gun", offset=np.radians(3), amp=np.radians(4), period=rng.uniform(5, 9), phase=rng.uniform(0, 6.3)
+            )
+        )
     if tc.unit == "ml":
         raised = not moving
-        joints.append(JointMotion("rack", offset=np.radians(30 if raised else 0),
-                                  amp=np.radians(15 if raised and maneuvers else (8 if raised else 0)),
-                                  period=12.0, phase=rng.uniform(0, 6.3)))  # fmt: skip
+        joints.append(
+            JointMotion(
+                "rack",
+                offset=np.radians(30 if raised else 0),
+                amp=np.radians(15 if raised and maneuvers else (8 if raised else 0)),
+                period=12.0,
+                phase=rng.uniform(0, 6.3),
+            )
+        )
     if tc.unit == "hel" and tc.behaviour != "parked":
-        joints += [JointMotion("rotor", rate=32.0, offset=rng.uniform(0, 6.3)),
-                   JointMotion("tail_rotor", rate=140.0, offset=rng.uniform(0, 6.3))]  # fmt: skip
+        joints += [
+            JointMotion("rotor", rate=32.0, offset=rng.uniform(0, 6.3)),
+            JointMotion("tail_rotor", rate=140.0, offset=rng.uniform(0, 6.3)),
+        ]
     if tc.unit == "uav" and tc.behaviour != "parked":
         joints.append(JointMotion("prop", rate=180.0, offset=rng.uniform(0, 6.3)))
     mot.joints = joints
@@ -205,8 +328,9 @@ def _target_motion(tc: TargetConfig, k: int, rng: np.random.Generator, terrain: 
 def parked(terrain: Terrain, xy, yaw: float, ride: float) -> Motion:
     """A vehicle standing on the ground at xy with heading yaw."""
     xy = np.asarray(xy, float)
-    tmp = Motion("ground", np.array([0.0, 1.0, 2.0]), np.repeat(xy[None], 3, 0), np.full(3, yaw), terrain,
-                 ride_height=ride)  # fmt: skip
+    tmp = Motion(
+        "ground", np.array([0.0, 1.0, 2.0]), np.repeat(xy[None], 3, 0), np.full(3, yaw), terrain, ride_height=ride
+    )
     p, R = tmp.pose(0.0)
     return Motion.fixed(p[0], R[0], terrain)
 
@@ -227,8 +351,15 @@ def _min_distance(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.min(np.linalg.norm(a - b, axis=1)))
 
 
-def _clutter(cfg: Scenario, rng: np.random.Generator, terrain: Terrain, paths: list[np.ndarray],
-             targets: list[Target], agent: Motion, t_end: float) -> list[Clutter]:  # fmt: skip
+def _clutter(
+    cfg: Scenario,
+    rng: np.random.Generator,
+    terrain: Terrain,
+    paths: list[np.ndarray],
+    targets: list[Target],
+    agent: Motion,
+    t_end: float,
+) -> list[Clutter]:
     w = cfg.world
     out: list[Clutter] = []
     keep_out = np.concatenate(paths)[:, :2]
@@ -252,8 +383,9 @@ def _clutter(cfg: Scenario, rng: np.random.Generator, terrain: Terrain, paths: l
             if np.min(np.linalg.norm(keep_out - xy, axis=1)) < clear + float(np.max(size[:2])):
                 continue
             z = float(terrain.height(*xy))
-            out.append(Clutter(kind, np.array([xy[0], xy[1], z]), size, rng.uniform(-np.pi, np.pi),
-                               int(rng.integers(4))))  # fmt: skip
+            out.append(
+                Clutter(kind, np.array([xy[0], xy[1], z]), size, rng.uniform(-np.pi, np.pi), int(rng.integers(4)))
+            )
             n -= 1
 
     place("rock", w.rocks, lambda: rng.uniform([0.4, 0.4, 0.3], [1.8, 1.6, 1.2]))
@@ -261,8 +393,12 @@ def _clutter(cfg: Scenario, rng: np.random.Generator, terrain: Terrain, paths: l
     place("tree", w.trees - n_con, lambda: np.array([rng.uniform(2.0, 4.0), 0.0, rng.uniform(5.0, 10.0)]))
     place("conifer", n_con, lambda: np.array([rng.uniform(1.5, 2.8), 0.0, rng.uniform(7.0, 14.0)]))
     place("bush", w.bushes, lambda: rng.uniform([0.7, 0.7, 0.5], [2.0, 1.8, 1.2]))
-    place("wall", w.ruins, lambda: np.array([rng.uniform(3.0, 9.0), rng.uniform(0.2, 0.35), rng.uniform(1.5, 5.0)]),
-          spread=(10.0, 80.0))  # fmt: skip
+    place(
+        "wall",
+        w.ruins,
+        lambda: np.array([rng.uniform(3.0, 9.0), rng.uniform(0.2, 0.35), rng.uniform(1.5, 5.0)]),
+        spread=(10.0, 80.0),
+    )
     if cfg.sampling.camouflage_occlusion:  # partial occluders between the agent and each target
         for tg in targets:
             t_app = float(np.clip(t_end / 2, 0, t_end))
@@ -278,10 +414,19 @@ def _clutter(cfg: Scenario, rng: np.random.Generator, terrain: Terrain, paths: l
                 if np.min(np.linalg.norm(keep_out - xy, axis=1)) < 3.0:
                     continue
                 kind = "wall" if w.ground == "urban" else "bush"
-                size = (np.array([rng.uniform(2, 4), 0.25, rng.uniform(1.2, 2.2)]) if kind == "wall"
-                        else rng.uniform([1.2, 1.0, 1.0], [2.2, 1.8, 1.6]))  # fmt: skip
-                out.append(Clutter(kind, np.array([xy[0], xy[1], float(terrain.height(*xy))]), size,
-                                   float(np.arctan2(u[1], u[0]) + np.pi / 2)))  # fmt: skip
+                size = (
+                    np.array([rng.uniform(2, 4), 0.25, rng.uniform(1.2, 2.2)])
+                    if kind == "wall"
+                    else rng.uniform([1.2, 1.0, 1.0], [2.2, 1.8, 1.6])
+                )
+                out.append(
+                    Clutter(
+                        kind,
+                        np.array([xy[0], xy[1], float(terrain.height(*xy))]),
+                        size,
+                        float(np.arctan2(u[1], u[0]) + np.pi / 2),
+                    )
+                )
     return out
 
 
@@ -334,7 +479,8 @@ def build_world(cfg: Scenario, seed: int) -> World:
                 unit = build_unit(tc.unit)
                 r = 0.5 * float(np.linalg.norm(unit.extents[:2]))
                 ok = _min_distance(path, agent_path) > r + 6.0 and all(
-                    _min_distance(path, q) > r + 4.0 for q in paths[1:])
+                    _min_distance(path, q) > r + 4.0 for q in paths[1:]
+                )
                 if ok:
                     break
             group = g
@@ -342,7 +488,17 @@ def build_world(cfg: Scenario, seed: int) -> World:
             disp = DISPLAY[tc.unit]
             counters[disp] = counters.get(disp, 0) + 1
             camo, paint = _camouflage(tc, cfg)
-            targets.append(Target(len(targets) + 1, tc.unit, CLASS_IDS[UNITS[tc.unit][0]], f"{disp}#{counters[disp]}",
-                                  camo, paint, mot, tc.behaviour))  # fmt: skip
+            targets.append(
+                Target(
+                    len(targets) + 1,
+                    tc.unit,
+                    CLASS_IDS[UNITS[tc.unit][0]],
+                    f"{disp}#{counters[disp]}",
+                    camo,
+                    paint,
+                    mot,
+                    tc.behaviour,
+                )
+            )
     clutter = _clutter(cfg, rng, terrain, paths, targets, agent, t_end)
     return World(cfg, seed, terrain, agent, rig, targets, clutter, light, haze, cfg.world.ground, times)
