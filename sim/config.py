@@ -90,7 +90,7 @@ class RenderConfig:
 class WorldConfig:
     size_m: float = _f(500.0, lo=50.0, hi=5000.0, doc="side of the square terrain, m")
     relief_m: float = _f(6.0, lo=0.0, hi=100.0, doc="height of the hills, m")
-    ground: str = _f("woodland", choices=GROUNDS, doc="terrain texture and default camouflage")
+    ground: str = _f("woodland", choices=GROUNDS + ("random",), doc="terrain texture and default camouflage")
     rocks: int = _f(60, lo=0, hi=2000, doc="number of rocks")
     trees: int = _f(80, lo=0, hi=2000, doc="number of trees")
     bushes: int = _f(80, lo=0, hi=2000, doc="number of bushes")
@@ -153,6 +153,7 @@ class Scenario:
     world: WorldConfig = field(default_factory=WorldConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     targets: list = _f([], doc="list of target groups")
+    random_targets: int = _f(0, lo=0, hi=100, doc="extra units of Table 1 drawn at random per seed")
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
 
     @property

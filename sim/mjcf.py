@@ -249,31 +249,28 @@ def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
                     material="bush",
                 )
             )
-        elif c.kind == "wall":
-            L, T, Hh = c.size
+        elif c.kind in ("wall", "ruin"):
             rng = np.random.default_rng([seed, 103, i])
-            k = 3
-            for j in range(k):  # a jagged broken wall: segments of different heights
-                seg_h = Hh * rng.uniform(0.4, 1.0)
-                off = (j - (k - 1) / 2) * L / k
-                p = c.pos + _rz(c.yaw) @ np.array([off, 0, 0]) + [0, 0, seg_h / 2 - 0.2]
-                body.append(
-                    _tag(
-                        "geom",
-                        type="box",
-                        size=_v([L / k / 2 * 0.97, T, seg_h / 2]),
-                        pos=_v(p),
-                        quat=q,
-                        material="wall",
-                    )
-                )
+            R = _rz(c.yaw)
+            if c.kind == "wall":
+                sides = [(np.zeros(2), c.size[0], 0.0)]
+            else:  # the shell of a building: up to four walls round a footprint
+                hx, hy = c.size[:2]
+                sides = [(np.array([0, s * hy]), hx, 0.0) for s in (-1, 1)]
+                sides += [(np.array([s * hx, 0]), hy, np.pi / 2) for s in (-1, 1)]
+                sides = [sd for sd in sides if rng.random() < 0.8]
+            for centre, half_len, ang in sides:
+                body += _broken_wall(c.pos + R @ np.array([centre[0], centre[1], 0.0]), half_len, c.yaw + ang,
+                                     c.size[2], rng)  # fmt: skip
     # ---- targets
     for tg in world.targets:
         unit = build_unit(tg.unit)
         tag = f"t{tg.id}"
         for pname, part in unit.parts.items():
             for gi, geom in enumerate(part.geoms):
-                b.mesh(f"{tg.unit}_{pname}_{gi}", geom.mesh)
+                name = f"{tg.unit}_{pname}_{gi}"
+                if f"{name}.obj" not in b.assets:  # one mesh asset per unit type
+                    b.mesh(name, geom.mesh)
         body.append(_unit_body(unit, "hull", tg, tag, top=True))
     # ---- agent and its stereo rig (MuJoCo camera frames)
     rig = world.rig
@@ -308,6 +305,23 @@ def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
         f"<worldbody>{''.join(body)}</worldbody></mujoco>"
     )
     return xml, b.assets
+
+
+def _broken_wall(base, half_len: float, yaw: float, height: float, rng, thick: float = 0.3) -> list[str]:
+    """A wall of segments with broken tops and a gap or two; boxes sunk 0.2 m into the ground."""
+    k = max(2, int(round(half_len / 1.5)))
+    seg = 2 * half_len / k
+    R = _rz(yaw)
+    q = _v(rot_to_quat(R))
+    out = []
+    for j in range(k):
+        if rng.random() < 0.2:
+            continue
+        h = height * rng.uniform(0.35, 1.0)
+        p = np.asarray(base) + R @ np.array([(j + 0.5) * seg - half_len, 0, 0]) + [0, 0, h / 2 - 0.2]
+        out.append(_tag("geom", type="box", size=_v([seg / 2 * 0.98, thick / 2, h / 2 + 0.1]), pos=_v(p), quat=q,
+                        material="wall"))  # fmt: skip
+    return out
 
 
 def _rz(yaw: float) -> np.ndarray:

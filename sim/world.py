@@ -81,7 +81,7 @@ class Target:
 
 @dataclass
 class Clutter:
-    kind: str  # rock | tree | conifer | bush | wall
+    kind: str  # rock | tree | conifer | bush | wall | ruin
     pos: np.ndarray  # (3,) world position of the base
     size: np.ndarray  # (3,) half sizes / radii, m
     yaw: float
@@ -288,7 +288,9 @@ def _target_motion(
             z = float(terrain.height(*xy)) + tc.altitude_m + unit.ride_height
             mot = Motion.fixed([xy[0], xy[1], z], rpy_to_rot(0.0, 0.0, yaw), terrain)
     moving = tc.behaviour in ("drive", "fly")
-    if tc.unit in ("tank", "tank_camo") and (not moving or maneuvers):
+    # moving parts slew only on units that stand still: a target that drives stays one rigid body,
+    # so its pose in objects.csv moves every pixel of it (what flow-based tracking assumes)
+    if tc.unit in ("tank", "tank_camo") and not moving:
         joints.append(
             JointMotion(
                 "turret",
@@ -335,8 +337,25 @@ def parked(terrain: Terrain, xy, yaw: float, ride: float) -> Motion:
     return Motion.fixed(p[0], R[0], terrain)
 
 
-def _camouflage(tc: TargetConfig, cfg: Scenario) -> tuple[bool, str]:
-    ground = cfg.world.ground
+def random_targets(n: int, rng: np.random.Generator, t_end: float) -> list[TargetConfig]:
+    """n units of Table 1 with random behaviour, speed, range and time of appearance."""
+    out = []
+    for i in range(n):
+        unit = str(rng.choice(list(UNITS)))
+        air = unit in ("hel", "uav")
+        if air:
+            behaviour = "fly" if unit == "uav" or i % 2 else "hover"
+        else:
+            behaviour = "parked" if i % 3 == 2 else "drive"  # a third stand still
+        speed = float(rng.uniform(15, 35) if air else rng.uniform(3, 14))
+        d0 = float(rng.uniform(18, 50))
+        out.append(TargetConfig(unit=unit, behaviour=behaviour, speed_mps=speed, distance_m=[d0, d0 + 20.0],
+                                appear_s=float(rng.uniform(0.15, 0.85) * t_end), altitude_m=float(rng.uniform(8, 30)),
+                                crossing=bool(rng.random() < 0.7)))  # fmt: skip
+    return out
+
+
+def _camouflage(tc: TargetConfig, cfg: Scenario, ground: str) -> tuple[bool, str]:
     if cfg.sampling.camouflage_occlusion:
         return True, ground
     if tc.camouflage == "none":
@@ -353,6 +372,7 @@ def _min_distance(a: np.ndarray, b: np.ndarray) -> float:
 
 def _clutter(
     cfg: Scenario,
+    ground: str,
     rng: np.random.Generator,
     terrain: Terrain,
     paths: list[np.ndarray],
@@ -389,16 +409,15 @@ def _clutter(
             n -= 1
 
     place("rock", w.rocks, lambda: rng.uniform([0.4, 0.4, 0.3], [1.8, 1.6, 1.2]))
-    n_con = w.trees // 3 if w.ground == "woodland" else 0
+    n_con = w.trees // 3 if ground == "woodland" else 0
     place("tree", w.trees - n_con, lambda: np.array([rng.uniform(2.0, 4.0), 0.0, rng.uniform(5.0, 10.0)]))
     place("conifer", n_con, lambda: np.array([rng.uniform(1.5, 2.8), 0.0, rng.uniform(7.0, 14.0)]))
     place("bush", w.bushes, lambda: rng.uniform([0.7, 0.7, 0.5], [2.0, 1.8, 1.2]))
-    place(
-        "wall",
-        w.ruins,
-        lambda: np.array([rng.uniform(3.0, 9.0), rng.uniform(0.2, 0.35), rng.uniform(1.5, 5.0)]),
-        spread=(10.0, 80.0),
-    )
+    n_bld = (w.ruins + 1) // 2  # half the ruins are shells of buildings, half lone walls
+    place("ruin", n_bld, lambda: np.array([rng.uniform(3.0, 7.0), rng.uniform(3.0, 6.0), rng.uniform(2.5, 7.0)]),
+          spread=(12.0, 70.0))  # fmt: skip
+    place("wall", w.ruins - n_bld, lambda: np.array([rng.uniform(3.0, 9.0), rng.uniform(0.2, 0.35),
+                                                      rng.uniform(1.5, 5.0)]), spread=(8.0, 60.0))  # fmt: skip
     if cfg.sampling.camouflage_occlusion:  # partial occluders between the agent and each target
         for tg in targets:
             t_app = float(np.clip(t_end / 2, 0, t_end))
@@ -413,7 +432,7 @@ def _clutter(
                 xy = p_t + u * rng.uniform(5.0, 9.0) + np.array([-u[1], u[0]]) * rng.uniform(-4, 4)
                 if np.min(np.linalg.norm(keep_out - xy, axis=1)) < 3.0:
                     continue
-                kind = "wall" if w.ground == "urban" else "bush"
+                kind = "wall" if ground == "urban" else "bush"
                 size = (
                     np.array([rng.uniform(2, 4), 0.25, rng.uniform(1.2, 2.2)])
                     if kind == "wall"
@@ -447,6 +466,7 @@ def build_world(cfg: Scenario, seed: int) -> World:
         light["dir"] = (np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), -np.sin(el))
         haze = float(rng.uniform(0.0, 0.7))
     light["name"] = lighting_name
+    ground = cfg.world.ground if cfg.world.ground != "random" else str(rng.choice(["woodland", "desert", "urban"]))
     rig_yaw = 0.0
     orbit_radius = 0.0
     if s.multi_angle or cfg.agent.path == "orbit":
@@ -469,7 +489,7 @@ def build_world(cfg: Scenario, seed: int) -> World:
     targets: list[Target] = []
     paths = [agent_path]
     counters: dict[str, int] = {}
-    for tc in cfg.targets:
+    for tc in list(cfg.targets) + random_targets(cfg.random_targets, rng, t_end):
         group: dict = {}
         for k in range(tc.count):
             for _attempt in range(30):
@@ -487,7 +507,7 @@ def build_world(cfg: Scenario, seed: int) -> World:
             paths.append(path)
             disp = DISPLAY[tc.unit]
             counters[disp] = counters.get(disp, 0) + 1
-            camo, paint = _camouflage(tc, cfg)
+            camo, paint = _camouflage(tc, cfg, ground)
             targets.append(
                 Target(
                     len(targets) + 1,
@@ -500,5 +520,5 @@ def build_world(cfg: Scenario, seed: int) -> World:
                     tc.behaviour,
                 )
             )
-    clutter = _clutter(cfg, rng, terrain, paths, targets, agent, t_end)
-    return World(cfg, seed, terrain, agent, rig, targets, clutter, light, haze, cfg.world.ground, times)
+    clutter = _clutter(cfg, ground, rng, terrain, paths, targets, agent, t_end)
+    return World(cfg, seed, terrain, agent, rig, targets, clutter, light, haze, ground, times)
