@@ -82,17 +82,15 @@ def generate(
 ) -> Summary:
     """Simulate ``cfg`` and write the sequence to ``out``. Returns a Summary."""
     from sim.mjcf import compile_world
-    from sim.render import SceneRenderer
+    from sim.render import SceneRenderer, import_mujoco
 
     out = Path(out)
     seed = cfg.seed if seed is None else int(seed)
+    mujoco = import_mujoco()  # a missing GL backend fails here, before anything is written
     prepare_output(out, overwrite)
     t_start = time.perf_counter()
     world = build_world(cfg, seed)
     comp = compile_world(world)
-    from sim.render import import_mujoco
-
-    mujoco = import_mujoco()
 
     data = mujoco.MjData(comp.model)
     rig = world.rig

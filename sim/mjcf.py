@@ -77,6 +77,11 @@ def _v(a) -> str:
     return " ".join(f"{float(x):.6g}" for x in np.ravel(a))
 
 
+def _vx(a) -> str:
+    """Exact text of floats (round-trips), for what ground truth depends on: the camera rig."""
+    return " ".join(repr(float(x)) for x in np.ravel(a))
+
+
 def _attr(**kw) -> str:
     return " ".join(f"{k}={quoteattr(str(v))}" for k, v in kw.items())
 
@@ -274,11 +279,11 @@ def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
         body.append(_unit_body(unit, "hull", tg, tag, top=True))
     # ---- agent and its stereo rig (MuJoCo camera frames)
     rig = world.rig
-    qc = _v(rot_to_quat(rig.R_body_mjcam))
+    qc = _vx(rot_to_quat(rig.R_body_mjcam))
     fovy = np.degrees(rig.fovy_rad)
     p0 = rig.T_body_cam0[:3, 3]
     p1 = rig.T_body_cam1[:3, 3]
-    cams = [_tag("camera", name=f"cam{k}", pos=_v(p), quat=qc, fovy=f"{fovy:.9g}") for k, p in enumerate((p0, p1))]
+    cams = [_tag("camera", name=f"cam{k}", pos=_vx(p), quat=qc, fovy=repr(float(fovy))) for k, p in enumerate((p0, p1))]
     body.append(f"<body {_attr(name='agent', mocap='true')}>{''.join(cams)}</body>")
     # ---- visual settings
     haze = world.haze

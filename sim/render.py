@@ -22,9 +22,15 @@ class RenderError(RuntimeError):
     pass
 
 
+GL_BACKENDS = ("egl", "osmesa", "glfw")
+
+
 def choose_gl_backend() -> str:
     """Set MUJOCO_GL (and PYOPENGL_PLATFORM) before mujoco is imported; returns the backend."""
     gl = os.environ.get("MUJOCO_GL")
+    if gl and gl.lower() not in GL_BACKENDS:
+        raise RenderError(f"MUJOCO_GL={gl!r} is not a backend; set it to one of {', '.join(GL_BACKENDS)} "
+                          "(egl or osmesa for offscreen rendering), or unset it to choose automatically")  # fmt: skip
     if not gl:
         if ctypes.util.find_library("EGL"):
             gl = "egl"
@@ -41,8 +47,10 @@ def choose_gl_backend() -> str:
 def import_mujoco():
     """mujoco, imported after the GL backend is chosen (it binds one at import)."""
     choose_gl_backend()
-    import mujoco
-
+    try:
+        import mujoco
+    except (ImportError, RuntimeError, OSError) as e:
+        raise RenderError(f"{GL_HELP} (importing mujoco with MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {e})") from None
     return mujoco
 
 
