@@ -33,7 +33,7 @@ test: setup
 	$(PY) -m pytest -q tests
 
 bench: setup
-	$(PY) -m sim.bench --out runs/bench
+	$(PY) -m sim.bench --out runs/bench --frames 60 --repeats 3
 
 lint: setup
 	$(VENV)/bin/ruff check sim perception eval tests

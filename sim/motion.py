@@ -20,6 +20,7 @@ from sim.geometry import GRAVITY_MPS2, rpy_to_rot, so3_log
 from sim.terrain import Terrain
 
 FD_STEP_S = 1e-4  # central-difference step for velocities and angular rates
+MAX_BANK_RAD = np.radians(35.0)
 
 
 @dataclass
@@ -86,7 +87,8 @@ class Motion:
             roll = np.zeros_like(t)
             if self.bank:
                 v = np.linalg.norm(self._sxy(t, 1), axis=1)
-                roll = np.arctan(v * self._syaw(t, 1) / GRAVITY_MPS2)
+                # coordinated turn, softly limited to MAX_BANK_RAD (a quad-rotor yaws without it)
+                roll = MAX_BANK_RAD * np.tanh(np.arctan(v * self._syaw(t, 1) / GRAVITY_MPS2) / MAX_BANK_RAD)
             roll, pitch = self._vibrate(t, roll, np.full_like(t, self.pitch_bias))
             R = rpy_to_rot(roll, pitch, yaw)
             z = np.full_like(t, self.ref_z + self.ride_height)
