@@ -38,7 +38,7 @@ def cmd_scenarios(a: argparse.Namespace) -> int:
         return 0
     for name in config.preset_names():
         s = config.load(name)
-        print(f"{s.name}-v{s.version:<3d} {s.frames:4d} frames  {s.description}")
+        print(f"{s.name + '-v' + str(s.version):16s} {s.frames:5d} frames  {s.description}")
     return 0
 
 
