@@ -50,6 +50,25 @@ def cmd_preview(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(a: argparse.Namespace) -> int:
+    from eval.evaluate import evaluate, format_report
+    from sim.format import dumps_json
+
+    if a.run is None and a.priors is None:
+        raise ValueError(
+            "nothing to score: give --run RUN (a SLAM run) and / or --priors NAME (priors of the sequence)"
+        )
+    r = evaluate(a.seq, a.run, a.priors)
+    print(format_report(r))
+    if a.json:
+        from pathlib import Path
+
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(dumps_json(r))
+        print(f"wrote {a.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bfm", description="battlefield metaverse testbed")
     sub = p.add_subparsers(dest="verb", required=True)
@@ -70,6 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--fps", type=float, default=None, help="video frame rate (default: the camera's)")
     v.add_argument("--no-video", action="store_true", help="only the contact sheet")
     v.set_defaults(fn=cmd_preview)
+    e = sub.add_parser("eval", help="score priors and / or a SLAM run against the sequence's ground truth")
+    e.add_argument("--seq", required=True, help="sequence folder (the ground truth)")
+    e.add_argument("--run", help="run folder of `bfm slam` (trajectory.tum, targets.csv, run.json)")
+    e.add_argument("--priors", help="name of priors under SEQ/priors/ to score")
+    e.add_argument("--json", help="also write the report as JSON here")
+    e.set_defaults(fn=cmd_eval)
     return p
 
 

@@ -490,3 +490,91 @@ def objects_rows_pose(obj: dict[str, np.ndarray], k: int) -> np.ndarray:
     """T_world_obj of row k of objects.csv columns."""
     q = np.array([obj["qw"][k], obj["qx"][k], obj["qy"][k], obj["qz"][k]])
     return make_T(quat_to_rot(q), [obj["x"][k], obj["y"][k], obj["z"][k]])
+
+
+# --------------------------------------------------------------------------- priors and runs
+def write_detections(path: Path, detections: list[dict]) -> None:
+    """detections/%06d.json: [{"id": tag in the instance image, "class_id", "score", "box_xyxy"}]."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(dumps_json(detections))
+
+
+def read_detections(path: Path) -> list[dict]:
+    d = read_json(path)
+    if not isinstance(d, list):
+        raise FormatError(f"{path}: expected a list of detections")
+    for k, det in enumerate(d):
+        miss = [key for key in ("id", "class_id", "score", "box_xyxy") if key not in det]
+        if miss:
+            raise FormatError(f"{path}: detection {k} lacks {miss}")
+    return d
+
+
+def write_priors_frame(root: Path, i: int, instance: np.ndarray | None = None, detections: list[dict] | None = None,
+                       flow_uv: np.ndarray | None = None, depth_m: np.ndarray | None = None,
+                       max_range_m: float = 655.0) -> None:  # fmt: skip
+    """Write what is given of frame i of a priors folder ``root`` (= <seq>/priors/<name>)."""
+    root = Path(root)
+    if instance is not None:
+        write_png(root / "instance" / frame_name(i, "png"), instance.astype(np.uint16))
+        write_detections(root / "detections" / frame_name(i, "json"), detections or [])
+    if flow_uv is not None:
+        write_flo(root / "flow" / frame_name(i, "flo"), flow_uv)
+    if depth_m is not None:
+        write_png(root / "depth" / frame_name(i, "png"), encode_depth(depth_m, max_range_m))
+
+
+class Priors:
+    """Reader of ``<seq>/priors/<name>/``: per-frame instance tags (uint16), detections, flow
+    (.flo) and depth (uint16 like the GT depth), each optional per kind; ``priors.json`` carries
+    the producer's settings and timing ({"timing_ms_per_frame": {stage: ms}})."""
+
+    def __init__(self, seq_root: str | Path, name: str):
+        self.root = Path(seq_root) / "priors" / name
+        if not self.root.is_dir():
+            have = (
+                sorted(p.name for p in (Path(seq_root) / "priors").glob("*"))
+                if (Path(seq_root) / "priors").is_dir()
+                else []
+            )
+            raise FormatError(f"{self.root}: no priors named '{name}' (this sequence has: {', '.join(have) or 'none'})")
+        self.name = name
+        meta = self.root / "priors.json"
+        self.meta = read_json(meta) if meta.exists() else {}
+
+    def has(self, kind: str) -> bool:
+        return (self.root / kind).is_dir()
+
+    def instance(self, i: int) -> np.ndarray:
+        return read_png(self.root / "instance" / frame_name(i, "png"), np.uint16, 1)
+
+    def detections(self, i: int) -> list[dict]:
+        return read_detections(self.root / "detections" / frame_name(i, "json"))
+
+    def flow(self, i: int) -> np.ndarray:
+        return read_flo(self.root / "flow" / frame_name(i, "flo"))
+
+    def depth_m(self, i: int, scale_m: float = DEPTH_SCALE_M) -> np.ndarray:
+        return decode_depth(read_png(self.root / "depth" / frame_name(i, "png"), np.uint16, 1), scale_m)
+
+
+class Run:
+    """Reader of a SLAM run folder: trajectory.tum (T_world_cam0 per frame), targets.csv,
+    run.json ({"frames", "frames_lost", "lost": [frame, ...], "timing": {"slam_fps", ...}})."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FormatError(f"{self.root}: not a run folder (it does not exist)")
+        for f in ("trajectory.tum", "run.json"):
+            if not (self.root / f).exists():
+                raise FormatError(f"{self.root}: incomplete run, {f} is missing")
+        self.meta = read_json(self.root / "run.json")
+        self.t_ns, self.T_world_cam0 = read_tum(self.root / "trajectory.tum")
+
+    def targets(self) -> dict[str, np.ndarray]:
+        p = self.root / "targets.csv"
+        if not p.exists():
+            return {c: np.zeros(0, np.int64 if c in ("frame", "t_ns", "track_id", "class_id", "moving") else float)
+                    for c in TARGET_COLUMNS}  # fmt: skip
+        return read_csv(p, TARGET_COLUMNS, {"frame", "t_ns", "track_id", "class_id", "moving"})

@@ -148,34 +148,52 @@ CONTOUR_UPSAMPLE = 4
 
 
 def mask_polygons(mask: np.ndarray, x_off: int = 0, y_off: int = 0) -> list[list[float]]:
-    """Outer contour polygons [x0, y0, x1, y1, ...] of a binary mask, in COCO coordinates.
+    """Contour polygons [x0, y0, x1, y1, ...] of a binary mask, in COCO coordinates.
 
     COCO coordinates put pixel (i, j) on the square [i, i+1] x [j, j+1] (pycocotools rasterises
     that way; OpenCV puts pixel centres at integers). The paper's steps (threshold,
     cv2.findContours, one polygon per contour) run on the mask upsampled 4x, so the polygon runs
     1/8 px inside the mask's outer pixel edges: pycocotools gives back the same pixels, where a
     contour through the centres of boundary pixels drops a row and a column (IoU ~0.92 on a
-    30x30 vehicle).
+    30x30 vehicle). COCO polygons have no holes (the polygons of an object are united), so each
+    hole (the gap under a helicopter's rotor, say) is spliced into its outer contour through a
+    zero-width cut; pycocotools' even-odd fill leaves it open.
     """
     s = CONTOUR_UPSAMPLE
     _, binary = cv2.threshold(mask.astype(np.uint8), 0, 1, cv2.THRESH_BINARY)
     up = np.kron(np.pad(binary, 1), np.ones((s, s), np.uint8))  # a zero border: contours close
-    contours, _ = cv2.findContours(up, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    contours, hier = cv2.findContours(up, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return []
+    hier = hier.reshape(-1, 4)  # next, previous, first child, parent
     polys = []
-    for c in contours:
-        if len(c) < 3:
-            continue
-        xy = (c.reshape(-1, 2).astype(float) + 0.5) / s - 1 + np.array([x_off, y_off])
+    for k, c in enumerate(contours):
+        if hier[k, 3] != -1 or len(c) < 3:
+            continue  # holes are handled with their outer contour
+        poly = c.reshape(-1, 2)
+        child = hier[k, 2]
+        while child != -1:
+            poly = _splice(poly, contours[child].reshape(-1, 2))
+            child = hier[child, 0]
+        xy = (poly.astype(float) + 0.5) / s - 1 + np.array([x_off, y_off])
         polys.append(np.round(xy, 3).reshape(-1).tolist())
     return polys
+
+
+def _splice(outer: np.ndarray, hole: np.ndarray) -> np.ndarray:
+    """One polygon: outer up to its vertex nearest the hole, round the hole, and back."""
+    d = ((outer[:, None, :] - hole[None, :, :]) ** 2).sum(-1)
+    k, j = np.unravel_index(int(np.argmin(d)), d.shape)
+    return np.concatenate([outer[: k + 1], hole[j:], hole[: j + 1], outer[k:]])
 
 
 def coco_annotations(
     instance: np.ndarray, frame: int, class_of: dict[int, int], start_id: int, min_pixels: int = 100
 ) -> list[dict]:
     """COCO annotations of one instance image by contours (paper 3.1): per instance of at least
-    ``min_pixels`` visible pixels, binarise its mask, cv2.findContours (outer contours), one
-    polygon per contour with 3+ points; bbox [x, y, w, h] and area (pixel count) from the mask."""
+    ``min_pixels`` visible pixels, binarise its mask, cv2.findContours, one polygon per outer
+    contour (holes spliced in, see mask_polygons); bbox [x, y, w, h] and area (pixel count) from
+    the mask."""
     out = []
     counts = np.bincount(instance.reshape(-1), minlength=1)
     boxes = ndimage.find_objects(instance)  # slice of label k at index k-1

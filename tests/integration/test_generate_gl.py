@@ -13,25 +13,9 @@ import pytest
 from sim import config
 from sim import format as fmt
 from sim.geometry import R_MJCAM_CV, inv_T, make_T
+from tests.integration.conftest import N_FRAMES
 
 pytestmark = pytest.mark.gl
-
-N_FRAMES = 14
-
-
-@pytest.fixture(scope="module")
-def seq_dir(tmp_path_factory):
-    from sim.generate import generate
-
-    out = tmp_path_factory.mktemp("gen") / "default"
-    cfg = config.load("default", {"frames": N_FRAMES})
-    generate(cfg, out, progress=False)
-    return out
-
-
-@pytest.fixture(scope="module")
-def seq(seq_dir):
-    return fmt.Sequence(seq_dir)
 
 
 def _gray(rgb):

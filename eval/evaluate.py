@@ -1,0 +1,157 @@
+"""`bfm eval`: score priors and / or a SLAM run against a sequence's ground truth.
+
+``evaluate(seq, run=None, priors=None)`` returns the report dict; the CLI prints it as a table
+and writes it as JSON. Keys (later issues may add keys, never rename)::
+
+    {"agent": {"ate_rmse_m", "rpe_trans_m_per_m", "frames_lost", "path_length_m", ...},
+     "segmentation": {"class_accuracy", "miou", "iou_min", "iou_max", "map", "map50", "per_class", ...},
+     "flow": {"epe_px", "fl_all"}, "depth": {"abs_rel", ...},
+     "targets": {"rmse_m", "velocity_rmse_mps", "moving_accuracy", "mota", "idf1", ...},
+     "timing": {"slam_fps", "priors_ms_per_frame"}}
+
+Sections that were not asked for (no run, no priors) are absent.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from eval.metrics.dense import DepthScore, FlowScore
+from eval.metrics.segmentation import FramePrediction, coco_map, segmentation_scores
+from eval.metrics.targets import target_scores
+from eval.metrics.trajectory import agent_scores
+from sim import format as fmt
+
+
+class EvalError(ValueError):
+    pass
+
+
+def load_predictions(priors: fmt.Priors, n: int) -> dict[int, FramePrediction]:
+    out = {}
+    for i in range(n):
+        p = priors.root / "instance" / fmt.frame_name(i, "png")
+        if not p.exists():
+            continue
+        dets = priors.detections(i)
+        out[i] = FramePrediction(priors.instance(i), {int(d["id"]): int(d["class_id"]) for d in dets},
+                                 {int(d["id"]): float(d["score"]) for d in dets})  # fmt: skip
+    return out
+
+
+def score_priors(seq: fmt.Sequence, priors: fmt.Priors) -> dict:
+    out: dict = {}
+    if priors.has("instance"):
+        preds = load_predictions(priors, seq.n)
+        if not preds:
+            raise EvalError(f"{priors.root / 'instance'}: no frames of this sequence")
+        frames = sorted(preds)
+        seg = segmentation_scores(((i, seq.instance(i)) for i in frames), preds, seq.meta.class_of)
+        seg.update(coco_map(seq.coco(), preds, frames))
+        seg["frames_scored"] = len(frames)
+        out["segmentation"] = seg
+    if priors.has("flow"):
+        fs = FlowScore()
+        for i in range(seq.n - 1):
+            p = priors.root / "flow" / fmt.frame_name(i, "flo")
+            if p.exists():
+                fs.add(priors.flow(i), seq.flow(i), seq.flow_valid(i))
+        out["flow"] = fs.result()
+    if priors.has("depth"):
+        ds = DepthScore(max_m=float(seq.meta.raw.get("max_range_m", 200.0)))
+        for i in range(seq.n):
+            p = priors.root / "depth" / fmt.frame_name(i, "png")
+            if p.exists():
+                ds.add(priors.depth_m(i, seq.meta.depth_scale_m), seq.depth_m(i))
+        out["depth"] = ds.result()
+    return out
+
+
+def score_run(seq: fmt.Sequence, run: fmt.Run) -> dict:
+    if len(run.t_ns) != seq.n and not np.isin(run.t_ns, seq.t_ns).all():
+        raise EvalError(f"{run.root / 'trajectory.tum'}: {len(run.t_ns)} poses whose times are not the frames of "
+                        f"{seq.root} ({seq.n} frames): the run and the sequence do not belong together")  # fmt: skip
+    if not np.isin(run.t_ns, seq.t_ns).all():
+        bad = run.t_ns[~np.isin(run.t_ns, seq.t_ns)][:3]
+        raise EvalError(f"{run.root / 'trajectory.tum'}: times {bad.tolist()} ns are not frames of {seq.root}")
+    lost_frames = set(int(f) for f in run.meta.get("lost", []))
+    frame_of = {int(t): i for i, t in enumerate(seq.t_ns)}
+    lost = np.array([frame_of[int(t)] in lost_frames for t in run.t_ns])
+    agent = agent_scores(seq.t_ns, seq.T_world_cam0, run.t_ns, run.T_world_cam0, lost)
+    T_gt_est = agent.pop("T_gt_est")
+    errors = agent.pop("errors_m")
+    agent.pop("t_ns")
+    agent["ate_errors_m"] = errors.tolist()
+    est = run.targets()
+    if len(est["frame"]) and (est["frame"].max() >= seq.n or est["frame"].min() < 0):
+        raise EvalError(f"{run.root / 'targets.csv'}: frames outside 0..{seq.n - 1}")
+    targets = target_scores(seq.objects(), est, T_gt_est)
+    return {"agent": agent, "targets": targets, "T_gt_est": T_gt_est.tolist()}
+
+
+def evaluate(seq_dir: str | Path, run_dir: str | Path | None = None, priors: str | None = None) -> dict:
+    seq = fmt.Sequence(seq_dir)
+    out: dict = {"sequence": str(seq_dir)}
+    timing: dict = {}
+    if priors is not None:
+        p = fmt.Priors(seq_dir, priors)
+        out.update(score_priors(seq, p))
+        out["priors"] = priors
+        timing["priors_ms_per_frame"] = p.meta.get("timing_ms_per_frame")
+    if run_dir is not None:
+        run = fmt.Run(run_dir)
+        out.update(score_run(seq, run))
+        out["run"] = str(run_dir)
+        timing["slam_fps"] = run.meta.get("timing", {}).get("slam_fps")
+    out["timing"] = timing
+    return out
+
+
+def _f(x, spec=".3f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def format_report(r: dict) -> str:
+    """A readable table of the report."""
+    head = f"sequence {r['sequence']}" + (f", run {r['run']}" if "run" in r else "")
+    rows: list[tuple[str, str]] = []
+    if "priors" in r:
+        head += f", priors {r['priors']}"
+    if "agent" in r:
+        a = r["agent"]
+        rows += [("agent ATE RMSE", f"{_f(a['ate_rmse_m'])} m (max {_f(a['ate_max_m'])} m)"),
+                 ("agent RPE", f"{_f(a['rpe_trans_m_per_m'], '.4f')} m/m; per frame "
+                               f"{_f(a['rpe_trans_m_per_frame'], '.4f')} m, {_f(a['rpe_rot_deg_per_frame'])} deg"),
+                 ("frames lost", f"{a['frames_lost']} (scored {a['frames_scored']})"),
+                 ("path length", f"{_f(a['path_length_m'], '.1f')} m")]  # fmt: skip
+    if "targets" in r:
+        t = r["targets"]
+        rows += [("target position RMSE", f"{_f(t['rmse_m'])} m"),
+                 ("target velocity RMSE", f"{_f(t['velocity_rmse_mps'])} m/s"),
+                 ("moving/static accuracy", _f(t["moving_accuracy"])),
+                 ("MOTA / IDF1", f"{_f(t['mota'])} / {_f(t['idf1'])} ({t['id_switches']} id switches, "
+                                 f"{len(t['tracks'])} tracks)")]  # fmt: skip
+    if "segmentation" in r:
+        s = r["segmentation"]
+        per = ", ".join(f"{k} {_f(v['iou'], '.2f')}" for k, v in s["per_class"].items())
+        rows += [("class accuracy", f"{_f(s['class_accuracy'])} over {s['matched']} matches"),
+                 ("mask IoU", f"mean {_f(s['miou'])}, min {_f(s['iou_min'])}, max {_f(s['iou_max'])}"),
+                 ("recall / precision", f"{_f(s['recall'])} / {_f(s['precision'])}"),
+                 ("COCO segm mAP", f"{_f(s['map'])} (@.5 {_f(s['map50'])})"),
+                 ("COCO bbox mAP", f"{_f(s['bbox_map'])} (@.5 {_f(s['bbox_map50'])})"),
+                 ("IoU per class", per)]  # fmt: skip
+    if "flow" in r:
+        rows += [("flow EPE / Fl-all", f"{_f(r['flow']['epe_px'])} px / {_f(r['flow']['fl_all'])}")]
+    if "depth" in r:
+        d = r["depth"]
+        rows += [("depth abs-rel / RMSE", f"{_f(d['abs_rel'], '.4f')} / {_f(d['rmse_m'])} m"),
+                 ("depth within 5 % / coverage", f"{_f(d['within_5pct'])} / {_f(d['coverage'])}")]  # fmt: skip
+    tm = r.get("timing", {})
+    if tm.get("slam_fps") is not None:
+        rows.append(("SLAM speed", f"{_f(tm['slam_fps'], '.1f')} frames/s"))
+    if tm.get("priors_ms_per_frame"):
+        rows.append(("priors ms/frame", ", ".join(f"{k} {v:.0f}" for k, v in tm["priors_ms_per_frame"].items())))
+    width = max((len(k) for k, _ in rows), default=0)
+    return "\n".join([head] + [f"  {k:<{width}}  {v}" for k, v in rows])
