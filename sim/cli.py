@@ -69,6 +69,16 @@ def cmd_eval(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_dataset(a: argparse.Namespace) -> int:
+    from sim.dataset import build
+
+    r = build(a.out, a.scenarios, a.sequences, a.frames, a.size, a.val, a.test, a.seed_base, a.modalities,
+              progress=not a.quiet)  # fmt: skip
+    print(f"dataset {r['out']}: {r['sequences']} sequences ({r['counts']}), {r['made']} generated, "
+          f"{r['kept']} already there, {r['seconds']:.0f} s")  # fmt: skip
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bfm", description="battlefield metaverse testbed")
     sub = p.add_subparsers(dest="verb", required=True)
@@ -89,6 +99,18 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--fps", type=float, default=None, help="video frame rate (default: the camera's)")
     v.add_argument("--no-video", action="store_true", help="only the contact sheet")
     v.set_defaults(fn=cmd_preview)
+    d = sub.add_parser("dataset", help="train / val / test sequences from disjoint seeds (resumable)")
+    d.add_argument("--scenarios", nargs="+", default=["train"], help="presets or YAML paths, used in turn")
+    d.add_argument("--sequences", type=int, required=True, help="number of sequences over all splits")
+    d.add_argument("--out", required=True, help="dataset folder")
+    d.add_argument("--frames", type=int, help="frames per sequence (overrides the scenarios)")
+    d.add_argument("--size", type=_size, help="image size WxH")
+    d.add_argument("--val", type=float, default=0.1, help="share of sequences for validation")
+    d.add_argument("--test", type=float, default=0.1, help="share of sequences for the test split")
+    d.add_argument("--seed-base", type=int, default=1000, help="first seed of the training split")
+    d.add_argument("--modalities", choices=["seg", "full"], default="seg", help="what each sequence holds")
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(fn=cmd_dataset)
     e = sub.add_parser("eval", help="score priors and / or a SLAM run against the sequence's ground truth")
     e.add_argument("--seq", required=True, help="sequence folder (the ground truth)")
     e.add_argument("--run", help="run folder of `bfm slam` (trajectory.tum, targets.csv, run.json)")

@@ -93,6 +93,11 @@ FRAME_DIRS = {
     "cam0/instance": "png",
 }
 FLOW_DIRS = {"cam0/flow": "flo", "cam0/flow_valid": "png"}
+#: what a sequence may hold per frame (meta.json "modalities"; absent = "full")
+MODALITY_SETS = {
+    "full": ("cam0/rgb", "cam1/rgb", "cam0/depth", "cam0/instance", "cam0/flow", "cam0/flow_valid"),
+    "seg": ("cam0/rgb", "cam0/depth", "cam0/instance"),
+}
 REQUIRED_FILES = [
     "meta.json",
     "frames.csv",
@@ -430,12 +435,18 @@ class Sequence:
         for f in REQUIRED_FILES:
             if not (self.root / f).exists():
                 raise FormatError(f"{self.root}: incomplete sequence, {f} is missing")
-        dirs = [(d, e, self.n) for d, e in FRAME_DIRS.items()] + [(d, e, self.n - 1) for d, e in FLOW_DIRS.items()]
+        have = set(self.meta.raw.get("modalities", MODALITY_SETS["full"]))
+        dirs = [(d, e, self.n) for d, e in FRAME_DIRS.items() if d in have]
+        dirs += [(d, e, self.n - 1) for d, e in FLOW_DIRS.items() if d in have]
         for d, ext, count in dirs:
             for i in range(count):
                 p = self.root / d / frame_name(i, ext)
                 if not p.exists():
                     raise FormatError(f"{self.root}: incomplete sequence, {d}/{frame_name(i, ext)} is missing")
+
+    @property
+    def modalities(self) -> tuple[str, ...]:
+        return tuple(self.meta.raw.get("modalities", MODALITY_SETS["full"]))
 
     def path(self, sub: str, i: int) -> Path:
         ext = FRAME_DIRS.get(sub) or FLOW_DIRS.get(sub) or "png"

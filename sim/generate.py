@@ -78,9 +78,22 @@ def prepare_output(out: Path, overwrite: bool) -> None:
 
 
 def generate(
-    cfg: Scenario, out: str | Path, seed: int | None = None, overwrite: bool = False, progress: bool = True
+    cfg: Scenario,
+    out: str | Path,
+    seed: int | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+    modalities: str = "full",
 ) -> Summary:
-    """Simulate ``cfg`` and write the sequence to ``out``. Returns a Summary."""
+    """Simulate ``cfg`` and write the sequence to ``out``. Returns a Summary.
+
+    modalities: "full" (everything of the format) or "seg" (left image, depth, instances, COCO,
+    poses and IMU: no right image, no flow; for segmentation training sets, ~1.8x faster).
+    meta.json lists the per-frame folders written under "modalities"."""
+    if modalities not in fmt.MODALITY_SETS:
+        raise ValueError(f"modalities must be one of {', '.join(fmt.MODALITY_SETS)}, got {modalities!r}")
+    stereo = "cam1/rgb" in fmt.MODALITY_SETS[modalities]
+    flow = "cam0/flow" in fmt.MODALITY_SETS[modalities]
     from sim.mjcf import compile_world
     from sim.render import SceneRenderer, import_mujoco
 
@@ -117,7 +130,7 @@ def generate(
             T_wb = snap.T_world_body[i]
             T_wc0 = T_wb @ T_body_cam0
             rgb0 = renderer.rgb(data, comp.cam_ids[0])
-            rgb1 = renderer.rgb(data, comp.cam_ids[1])
+            rgb1 = renderer.rgb(data, comp.cam_ids[1]) if stereo else None
             geom, depth_f = labeller.geom_ids_depth(data, comp.cam_ids[0])
             body = np.where(geom >= 0, comp.model.geom_bodyid[np.maximum(geom, 0)], -1)
             inst = np.where(geom >= 0, comp.geom_instance[np.maximum(geom, 0)], 0).astype(np.uint16)
@@ -125,11 +138,12 @@ def generate(
             depth_m = fmt.decode_depth(depth_q, ds)
             jobs += [
                 pool.submit(fmt.write_png, out / "cam0/rgb" / fmt.frame_name(i, "png"), rgb0),
-                pool.submit(fmt.write_png, out / "cam1/rgb" / fmt.frame_name(i, "png"), rgb1),
                 pool.submit(fmt.write_png, out / "cam0/depth" / fmt.frame_name(i, "png"), depth_q),
                 pool.submit(fmt.write_png, out / "cam0/instance" / fmt.frame_name(i, "png"), inst),
             ]
-            if prev is not None:
+            if stereo:
+                jobs.append(pool.submit(fmt.write_png, out / "cam1/rgb" / fmt.frame_name(i, "png"), rgb1))
+            if prev is not None and flow:
                 _write_flow(pool, jobs, out, i - 1, prev, depth_m, T_wc0, body_T, K)
             ids, counts = np.unique(inst[inst > 0], return_counts=True)
             pix = dict(zip(ids.tolist(), counts.tolist(), strict=True))
@@ -166,7 +180,7 @@ def generate(
         renderer.close()
         labeller.close()
         pool.shutdown(wait=True)
-    _write_tables(out, world, t_ns, np.array(cam_T), np.array(body_T_list), obj_rows, annotations, seed)
+    _write_tables(out, world, t_ns, np.array(cam_T), np.array(body_T_list), obj_rows, annotations, seed, modalities)
     now = time.perf_counter()
     return Summary(out, n, len(world.targets), len(seen), now - t_start, now - t_loop)
 
@@ -182,7 +196,8 @@ def _write_flow(pool, jobs, out: Path, i: int, prev, depth_t1_m, T_wc_t1, body_T
     jobs.append(pool.submit(fmt.write_png, out / "cam0/flow_valid" / fmt.frame_name(i, "png"), valid.astype(np.uint8)))
 
 
-def _write_tables(out: Path, world: World, t_ns, cam_T, body_T, obj_rows, annotations, seed: int) -> None:
+def _write_tables(out: Path, world: World, t_ns, cam_T, body_T, obj_rows, annotations, seed: int,
+                  modalities: str) -> None:  # fmt: skip
     cfg = world.scenario
     rig = world.rig
     fmt.write_csv(out / "frames.csv", ["frame", "t_ns"], [[i, int(t)] for i, t in enumerate(t_ns)])
@@ -229,6 +244,7 @@ def _write_tables(out: Path, world: World, t_ns, cam_T, body_T, obj_rows, annota
         "scenario": cfg.to_dict(),
         "seed": seed,
         "frames": cfg.frames,
+        "modalities": list(fmt.MODALITY_SETS[modalities]),
         "image_size": [rig.width, rig.height],
         "camera_hz": cfg.camera.hz,
         "K": rig.K.tolist(),

@@ -19,7 +19,7 @@ def panel(seq: fmt.Sequence, i: int, scale: float = 0.5) -> np.ndarray:
     rgb = seq.rgb(i)
     inst = seq.instance(i)
     depth = seq.depth_m(i)
-    if i < seq.n - 1:
+    if i < seq.n - 1 and "cam0/flow" in seq.modalities:
         fl = flow_to_rgb(seq.flow(i), valid=seq.flow_valid(i))
     else:
         fl = np.zeros_like(rgb)

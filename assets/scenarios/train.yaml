@@ -7,6 +7,7 @@ description: segmentation training data, all four sampling strategies, random un
 frames: 40
 seed: 100
 camera: {hz: 5.0}
+world: {ground: random}
 imu: {hz: 200.0}
 agent: {kind: ground, speed_mps: 5.0, random_turns: 1}
 random_targets: 8
