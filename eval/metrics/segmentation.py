@@ -13,6 +13,7 @@ on detections, and crowd GT would be ignored by the matcher).
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 from dataclasses import dataclass, field
 
@@ -137,7 +138,7 @@ def coco_map(coco_gt: dict, predictions, frames: list[int] | None = None) -> dic
     out = {"map": 0.0, "map50": 0.0, "bbox_map": 0.0, "bbox_map50": 0.0, "detections": len(dets)}
     if not dets:
         return out
-    gt = {k: v for k, v in coco_gt.items()}
+    gt = copy.deepcopy(coco_gt)  # pycocotools rewrites annotations in place
     for a in gt["annotations"]:
         a.setdefault("iscrowd", 0)
     with contextlib.redirect_stdout(io.StringIO()):
@@ -154,5 +155,8 @@ def coco_map(coco_gt: dict, predictions, frames: list[int] | None = None) -> dic
             out[f"{key}map"] = max(float(E.stats[0]), 0.0)
             out[f"{key}map50"] = max(float(E.stats[1]), 0.0)
             if kind == "segm":
-                out["map_small"], out["map_medium"], out["map_large"] = (float(x) for x in E.stats[3:6])
+                # COCO size ranges; None where no object of that size was there (pycocotools: -1)
+                out["map_small"], out["map_medium"], out["map_large"] = (
+                    float(x) if x >= 0 else None for x in E.stats[3:6]
+                )
     return out

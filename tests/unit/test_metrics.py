@@ -99,12 +99,6 @@ class TestSegmentation:
         for key in ("map", "map50", "bbox_map", "bbox_map50"):
             assert m[key] == pytest.approx(1.0, abs=1e-6), key
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="coco_map's shallow copy of coco_gt shares the annotation dicts with pycocotools, whose "
-        "COCOeval._prepare rewrites them in place: polygons become RLE with bytes counts (the dict is no "
-        "longer JSON-serialisable) and 'ignore' / '_ignore' keys are added",
-    )
     def test_coco_map_leaves_the_ground_truth_dict_unchanged(self):
         import copy
         import json
