@@ -36,8 +36,11 @@ def load_predictions(priors: fmt.Priors, n: int) -> dict[int, FramePrediction]:
         if not p.exists():
             continue
         dets = priors.detections(i)
-        out[i] = FramePrediction(priors.instance(i), {int(d["id"]): int(d["class_id"]) for d in dets},
-                                 {int(d["id"]): float(d["score"]) for d in dets})  # fmt: skip
+        out[i] = FramePrediction(
+            priors.instance(i),
+            {int(d["id"]): int(d["class_id"]) for d in dets},
+            {int(d["id"]): float(d["score"]) for d in dets},
+        )
     return out
 
 
@@ -71,8 +74,10 @@ def score_priors(seq: fmt.Sequence, priors: fmt.Priors) -> dict:
 
 def score_run(seq: fmt.Sequence, run: fmt.Run) -> dict:
     if len(run.t_ns) != seq.n and not np.isin(run.t_ns, seq.t_ns).all():
-        raise EvalError(f"{run.root / 'trajectory.tum'}: {len(run.t_ns)} poses whose times are not the frames of "
-                        f"{seq.root} ({seq.n} frames): the run and the sequence do not belong together")  # fmt: skip
+        raise EvalError(
+            f"{run.root / 'trajectory.tum'}: {len(run.t_ns)} poses whose times are not the frames of "
+            f"{seq.root} ({seq.n} frames): the run and the sequence do not belong together"
+        )
     if not np.isin(run.t_ns, seq.t_ns).all():
         bad = run.t_ns[~np.isin(run.t_ns, seq.t_ns)][:3]
         raise EvalError(f"{run.root / 'trajectory.tum'}: times {bad.tolist()} ns are not frames of {seq.root}")
@@ -121,33 +126,46 @@ def format_report(r: dict) -> str:
         head += f", priors {r['priors']}"
     if "agent" in r:
         a = r["agent"]
-        rows += [("agent ATE RMSE", f"{_f(a['ate_rmse_m'])} m (max {_f(a['ate_max_m'])} m)"),
-                 ("agent RPE", f"{_f(a['rpe_trans_m_per_m'], '.4f')} m/m; per frame "
-                               f"{_f(a['rpe_trans_m_per_frame'], '.4f')} m, {_f(a['rpe_rot_deg_per_frame'])} deg"),
-                 ("frames lost", f"{a['frames_lost']} (scored {a['frames_scored']})"),
-                 ("path length", f"{_f(a['path_length_m'], '.1f')} m")]  # fmt: skip
+        rows += [
+            ("agent ATE RMSE", f"{_f(a['ate_rmse_m'])} m (max {_f(a['ate_max_m'])} m)"),
+            (
+                "agent RPE",
+                f"{_f(a['rpe_trans_m_per_m'], '.4f')} m/m; per frame "
+                f"{_f(a['rpe_trans_m_per_frame'], '.4f')} m, {_f(a['rpe_rot_deg_per_frame'])} deg",
+            ),
+            ("frames lost", f"{a['frames_lost']} (scored {a['frames_scored']})"),
+            ("path length", f"{_f(a['path_length_m'], '.1f')} m"),
+        ]
     if "targets" in r:
         t = r["targets"]
-        rows += [("target position RMSE", f"{_f(t['rmse_m'])} m"),
-                 ("target velocity RMSE", f"{_f(t['velocity_rmse_mps'])} m/s"),
-                 ("moving/static accuracy", _f(t["moving_accuracy"])),
-                 ("MOTA / IDF1", f"{_f(t['mota'])} / {_f(t['idf1'])} ({t['id_switches']} id switches, "
-                                 f"{len(t['tracks'])} tracks)")]  # fmt: skip
+        rows += [
+            ("target position RMSE", f"{_f(t['rmse_m'])} m"),
+            ("target velocity RMSE", f"{_f(t['velocity_rmse_mps'])} m/s"),
+            ("moving/static accuracy", _f(t["moving_accuracy"])),
+            (
+                "MOTA / IDF1",
+                f"{_f(t['mota'])} / {_f(t['idf1'])} ({t['id_switches']} id switches, {len(t['tracks'])} tracks)",
+            ),
+        ]
     if "segmentation" in r:
         s = r["segmentation"]
         per = ", ".join(f"{k} {_f(v['iou'], '.2f')}" for k, v in s["per_class"].items())
-        rows += [("class accuracy", f"{_f(s['class_accuracy'])} over {s['matched']} matches"),
-                 ("mask IoU", f"mean {_f(s['miou'])}, min {_f(s['iou_min'])}, max {_f(s['iou_max'])}"),
-                 ("recall / precision", f"{_f(s['recall'])} / {_f(s['precision'])}"),
-                 ("COCO segm mAP", f"{_f(s['map'])} (@.5 {_f(s['map50'])})"),
-                 ("COCO bbox mAP", f"{_f(s['bbox_map'])} (@.5 {_f(s['bbox_map50'])})"),
-                 ("IoU per class", per)]  # fmt: skip
+        rows += [
+            ("class accuracy", f"{_f(s['class_accuracy'])} over {s['matched']} matches"),
+            ("mask IoU", f"mean {_f(s['miou'])}, min {_f(s['iou_min'])}, max {_f(s['iou_max'])}"),
+            ("recall / precision", f"{_f(s['recall'])} / {_f(s['precision'])}"),
+            ("COCO segm mAP", f"{_f(s['map'])} (@.5 {_f(s['map50'])})"),
+            ("COCO bbox mAP", f"{_f(s['bbox_map'])} (@.5 {_f(s['bbox_map50'])})"),
+            ("IoU per class", per),
+        ]
     if "flow" in r:
         rows += [("flow EPE / Fl-all", f"{_f(r['flow']['epe_px'])} px / {_f(r['flow']['fl_all'])}")]
     if "depth" in r:
         d = r["depth"]
-        rows += [("depth abs-rel / RMSE", f"{_f(d['abs_rel'], '.4f')} / {_f(d['rmse_m'])} m"),
-                 ("depth within 5 % / coverage", f"{_f(d['within_5pct'])} / {_f(d['coverage'])}")]  # fmt: skip
+        rows += [
+            ("depth abs-rel / RMSE", f"{_f(d['abs_rel'], '.4f')} / {_f(d['rmse_m'])} m"),
+            ("depth within 5 % / coverage", f"{_f(d['within_5pct'])} / {_f(d['coverage'])}"),
+        ]
     tm = r.get("timing", {})
     if tm.get("slam_fps") is not None:
         rows.append(("SLAM speed", f"{_f(tm['slam_fps'], '.1f')} frames/s"))
@@ -155,3 +173,43 @@ def format_report(r: dict) -> str:
         rows.append(("priors ms/frame", ", ".join(f"{k} {v:.0f}" for k, v in tm["priors_ms_per_frame"].items())))
     width = max((len(k) for k, _ in rows), default=0)
     return "\n".join([head] + [f"  {k:<{width}}  {v}" for k, v in rows])
+
+
+def score_segmenter(predict, sequences: list[Path], max_frames: int = 60) -> dict:
+    """Segmentation scores and COCO mAP of ``predict`` (rgb -> (labels, detections)) on frames
+    spread evenly over the given sequences (at most ``max_frames`` in all). COCO image ids are
+    made unique across sequences (sequence k, frame i -> k * 1_000_000 + i)."""
+    seqs = [fmt.Sequence(s) for s in sequences]
+    total = sum(s.n for s in seqs)
+    step = max(1, total // max(max_frames, 1))
+    preds: dict[int, FramePrediction] = {}
+    gts: list[tuple[int, np.ndarray]] = []
+    class_of: dict[int, int] = {}
+    coco = {"images": [], "annotations": [], "categories": []}
+    k_offset = 1_000_000
+    for k, seq in enumerate(seqs):
+        c = seq.coco()
+        coco["categories"] = c["categories"]
+        frames = list(range(0, seq.n, step))
+        keep = set(frames)
+        coco["images"] += [dict(im, id=k * k_offset + im["id"]) for im in c["images"] if im["id"] in keep]
+        coco["annotations"] += [
+            dict(a, id=k * k_offset + a["id"], image_id=k * k_offset + a["image_id"])
+            for a in c["annotations"]
+            if a["image_id"] in keep
+        ]
+        for i in frames:
+            labels, dets = predict(seq.rgb(i))
+            key = k * k_offset + i
+            preds[key] = FramePrediction(
+                labels, {d["id"]: d["class_id"] for d in dets}, {d["id"]: d["score"] for d in dets}
+            )
+            # instance ids are per sequence: make them unique too
+            inst = seq.instance(i).astype(np.int64)
+            gts.append((key, np.where(inst > 0, inst + k * 1000, 0)))
+        class_of.update({iid + k * 1000: c for iid, c in seq.meta.class_of.items()})
+    seg = segmentation_scores(gts, preds, class_of)
+    seg.update(coco_map(coco, preds, sorted(preds)))
+    seg["frames_scored"] = len(preds)
+    seg.pop("ious")
+    return seg

@@ -72,10 +72,51 @@ def cmd_eval(a: argparse.Namespace) -> int:
 def cmd_dataset(a: argparse.Namespace) -> int:
     from sim.dataset import build
 
-    r = build(a.out, a.scenarios, a.sequences, a.frames, a.size, a.val, a.test, a.seed_base, a.modalities,
-              progress=not a.quiet)  # fmt: skip
-    print(f"dataset {r['out']}: {r['sequences']} sequences ({r['counts']}), {r['made']} generated, "
-          f"{r['kept']} already there, {r['seconds']:.0f} s")  # fmt: skip
+    r = build(
+        a.out,
+        a.scenarios,
+        a.sequences,
+        a.frames,
+        a.size,
+        a.val,
+        a.test,
+        a.seed_base,
+        a.modalities,
+        progress=not a.quiet,
+    )
+    print(
+        f"dataset {r['out']}: {r['sequences']} sequences ({r['counts']}), {r['made']} generated, "
+        f"{r['kept']} already there, {r['seconds']:.0f} s"
+    )
+    return 0
+
+
+def cmd_train_seg(a: argparse.Namespace) -> int:
+    from eval.evaluate import score_segmenter
+    from perception.segmentation.infer import Segmenter
+    from perception.segmentation.train import TrainConfig, train
+    from sim.dataset import sequences_of
+
+    cfg = TrainConfig(
+        preset=a.preset, data=str(a.data), steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads
+    )
+    val = sequences_of(a.data, "val")
+
+    def validate(model) -> dict:
+        r = score_segmenter(Segmenter(model=model), val, max_frames=a.val_frames)
+        return {k: r[k] for k in ("map", "map50", "class_accuracy", "miou", "recall", "precision", "frames_scored")}
+
+    r = train(
+        cfg,
+        sequences_of(a.data, "train"),
+        a.out,
+        resume=a.resume,
+        validate=validate if a.val_frames else None,
+        progress=not a.quiet,
+    )
+    print(f"trained {r['step']} steps in {r['seconds']:.0f} s, last loss {r['loss']:.3f}; weights {a.out}/model.pt")
+    if r["val"]:
+        print("validation: " + ", ".join(f"{k} {v:.3f}" for k, v in r["val"].items() if isinstance(v, float)))
     return 0
 
 
@@ -111,6 +152,19 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--modalities", choices=["seg", "full"], default="seg", help="what each sequence holds")
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=cmd_dataset)
+    t = sub.add_parser("train-seg", help="train Mask R-CNN from scratch on a dataset (checkpointed, resumable)")
+    t.add_argument("--data", required=True, help="dataset folder of `bfm dataset`")
+    t.add_argument("--preset", default="cpu-small", choices=["cpu-small", "resnet50", "resnet101"])
+    t.add_argument("--out", required=True, help="training run folder")
+    t.add_argument("--steps", type=int, default=2000, help="total optimiser steps (may grow on --resume)")
+    t.add_argument("--batch", type=int, default=4)
+    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default)")
+    t.add_argument("--val-frames", type=int, default=40, help="validation frames per epoch (0 = none)")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(fn=cmd_train_seg)
     e = sub.add_parser("eval", help="score priors and / or a SLAM run against the sequence's ground truth")
     e.add_argument("--seq", required=True, help="sequence folder (the ground truth)")
     e.add_argument("--run", help="run folder of `bfm slam` (trajectory.tum, targets.csv, run.json)")

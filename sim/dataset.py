@@ -47,9 +47,18 @@ def _complete(path: Path) -> bool:
         return False
 
 
-def build(out: str | Path, scenarios: list[str], sequences: int, frames: int | None = None,
-          size: tuple[int, int] | None = None, val_fraction: float = 0.1, test_fraction: float = 0.1,
-          seed_base: int = 1000, modalities: str = "seg", progress: bool = True) -> dict:  # fmt: skip
+def build(
+    out: str | Path,
+    scenarios: list[str],
+    sequences: int,
+    frames: int | None = None,
+    size: tuple[int, int] | None = None,
+    val_fraction: float = 0.1,
+    test_fraction: float = 0.1,
+    seed_base: int = 1000,
+    modalities: str = "seg",
+    progress: bool = True,
+) -> dict:
     from sim.generate import generate
 
     out = Path(out)
@@ -60,9 +69,13 @@ def build(out: str | Path, scenarios: list[str], sequences: int, frames: int | N
         overrides["camera"] = {"width": size[0], "height": size[1]}
     cfgs = {s: config.load(s, overrides) for s in scenarios}  # validate everything before writing
     splits = plan(scenarios, sequences, val_fraction, test_fraction, seed_base)
-    settings = {"scenarios": {s: c.to_dict() for s, c in cfgs.items()}, "modalities": modalities,
-                "splits": {k: [{"scenario": s, "seed": sd, "path": f"{k}/{s}-s{sd}"} for s, sd in v]
-                           for k, v in splits.items()}}  # fmt: skip
+    settings = {
+        "scenarios": {s: c.to_dict() for s, c in cfgs.items()},
+        "modalities": modalities,
+        "splits": {
+            k: [{"scenario": s, "seed": sd, "path": f"{k}/{s}-s{sd}"} for s, sd in v] for k, v in splits.items()
+        },
+    }
     if (out / "dataset.json").exists():
         old = json.loads((out / "dataset.json").read_text())
         if old != json.loads(fmt.dumps_json(settings)):
@@ -82,12 +95,20 @@ def build(out: str | Path, scenarios: list[str], sequences: int, frames: int | N
             made += 1
             frames_done += s.frames
             if progress:
-                sys.stderr.write(f"\r[{made + kept}/{total}] {split}/{path.name}: {s.frames} frames, "
-                                 f"{frames_done / (time.perf_counter() - t0):.1f} frames/s   ")  # fmt: skip
+                sys.stderr.write(
+                    f"\r[{made + kept}/{total}] {split}/{path.name}: {s.frames} frames, "
+                    f"{frames_done / (time.perf_counter() - t0):.1f} frames/s   "
+                )
     if progress:
         sys.stderr.write("\n")
-    return {"out": str(out), "made": made, "kept": kept, "sequences": total,
-            "counts": {k: len(v) for k, v in splits.items()}, "seconds": time.perf_counter() - t0}  # fmt: skip
+    return {
+        "out": str(out),
+        "made": made,
+        "kept": kept,
+        "sequences": total,
+        "counts": {k: len(v) for k, v in splits.items()},
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def sequences_of(root: str | Path, split: str) -> list[Path]:

@@ -521,9 +521,15 @@ def read_detections(path: Path) -> list[dict]:
     return d
 
 
-def write_priors_frame(root: Path, i: int, instance: np.ndarray | None = None, detections: list[dict] | None = None,
-                       flow_uv: np.ndarray | None = None, depth_m: np.ndarray | None = None,
-                       max_range_m: float = 655.0) -> None:  # fmt: skip
+def write_priors_frame(
+    root: Path,
+    i: int,
+    instance: np.ndarray | None = None,
+    detections: list[dict] | None = None,
+    flow_uv: np.ndarray | None = None,
+    depth_m: np.ndarray | None = None,
+    max_range_m: float = 655.0,
+) -> None:
     """Write what is given of frame i of a priors folder ``root`` (= <seq>/priors/<name>)."""
     root = Path(root)
     if instance is not None:
@@ -586,6 +592,8 @@ class Run:
     def targets(self) -> dict[str, np.ndarray]:
         p = self.root / "targets.csv"
         if not p.exists():
-            return {c: np.zeros(0, np.int64 if c in ("frame", "t_ns", "track_id", "class_id", "moving") else float)
-                    for c in TARGET_COLUMNS}  # fmt: skip
+            return {
+                c: np.zeros(0, np.int64 if c in ("frame", "t_ns", "track_id", "class_id", "moving") else float)
+                for c in TARGET_COLUMNS
+            }
         return read_csv(p, TARGET_COLUMNS, {"frame", "t_ns", "track_id", "class_id", "moving"})

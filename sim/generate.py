@@ -196,8 +196,9 @@ def _write_flow(pool, jobs, out: Path, i: int, prev, depth_t1_m, T_wc_t1, body_T
     jobs.append(pool.submit(fmt.write_png, out / "cam0/flow_valid" / fmt.frame_name(i, "png"), valid.astype(np.uint8)))
 
 
-def _write_tables(out: Path, world: World, t_ns, cam_T, body_T, obj_rows, annotations, seed: int,
-                  modalities: str) -> None:  # fmt: skip
+def _write_tables(
+    out: Path, world: World, t_ns, cam_T, body_T, obj_rows, annotations, seed: int, modalities: str
+) -> None:
     cfg = world.scenario
     rig = world.rig
     fmt.write_csv(out / "frames.csv", ["frame", "t_ns"], [[i, int(t)] for i, t in enumerate(t_ns)])

@@ -265,8 +265,9 @@ def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
                 sides += [(np.array([s * hx, 0]), hy, np.pi / 2) for s in (-1, 1)]
                 sides = [sd for sd in sides if rng.random() < 0.8]
             for centre, half_len, ang in sides:
-                body += _broken_wall(c.pos + R @ np.array([centre[0], centre[1], 0.0]), half_len, c.yaw + ang,
-                                     c.size[2], rng)  # fmt: skip
+                body += _broken_wall(
+                    c.pos + R @ np.array([centre[0], centre[1], 0.0]), half_len, c.yaw + ang, c.size[2], rng
+                )
     # ---- targets
     for tg in world.targets:
         unit = build_unit(tg.unit)
@@ -290,16 +291,23 @@ def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
     fog_end = np.interp(haze, [0, 1], [4000.0, 180.0])
     fog_start = fog_end * np.interp(haze, [0, 1], [0.25, 0.0])
     fog = _v(list(lt["fog"]) + [1.0])
-    vis = "".join([
-        "<visual>",
-        _tag("global", offwidth=rig.width, offheight=rig.height),
-        _tag("quality", offsamples=4 if cfg.render.antialias else 0, shadowsize=2048),
-        _tag("map", znear=f"{ZNEAR_M / EXTENT:.9g}", zfar=f"{ZFAR_M / EXTENT:.9g}",
-             fogstart=f"{fog_start / EXTENT:.6g}", fogend=f"{fog_end / EXTENT:.6g}"),
-        _tag("headlight", active="1", ambient="0.05 0.05 0.05", diffuse="0.08 0.08 0.08", specular="0 0 0"),
-        _tag("rgba", fog=fog, haze=fog),
-        "</visual>",
-    ])  # fmt: skip
+    vis = "".join(
+        [
+            "<visual>",
+            _tag("global", offwidth=rig.width, offheight=rig.height),
+            _tag("quality", offsamples=4 if cfg.render.antialias else 0, shadowsize=2048),
+            _tag(
+                "map",
+                znear=f"{ZNEAR_M / EXTENT:.9g}",
+                zfar=f"{ZFAR_M / EXTENT:.9g}",
+                fogstart=f"{fog_start / EXTENT:.6g}",
+                fogend=f"{fog_end / EXTENT:.6g}",
+            ),
+            _tag("headlight", active="1", ambient="0.05 0.05 0.05", diffuse="0.08 0.08 0.08", specular="0 0 0"),
+            _tag("rgba", fog=fog, haze=fog),
+            "</visual>",
+        ]
+    )
     xml = (
         f'<mujoco model="bfm">'
         f'<compiler angle="radian" autolimits="true"/>'
@@ -324,8 +332,16 @@ def _broken_wall(base, half_len: float, yaw: float, height: float, rng, thick: f
             continue
         h = height * rng.uniform(0.35, 1.0)
         p = np.asarray(base) + R @ np.array([(j + 0.5) * seg - half_len, 0, 0]) + [0, 0, h / 2 - 0.2]
-        out.append(_tag("geom", type="box", size=_v([seg / 2 * 0.98, thick / 2, h / 2 + 0.1]), pos=_v(p), quat=q,
-                        material="wall"))  # fmt: skip
+        out.append(
+            _tag(
+                "geom",
+                type="box",
+                size=_v([seg / 2 * 0.98, thick / 2, h / 2 + 0.1]),
+                pos=_v(p),
+                quat=q,
+                material="wall",
+            )
+        )
     return out
 
 

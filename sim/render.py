@@ -29,8 +29,10 @@ def choose_gl_backend() -> str:
     """Set MUJOCO_GL (and PYOPENGL_PLATFORM) before mujoco is imported; returns the backend."""
     gl = os.environ.get("MUJOCO_GL")
     if gl and gl.lower() not in GL_BACKENDS:
-        raise RenderError(f"MUJOCO_GL={gl!r} is not a backend; set it to one of {', '.join(GL_BACKENDS)} "
-                          "(egl or osmesa for offscreen rendering), or unset it to choose automatically")  # fmt: skip
+        raise RenderError(
+            f"MUJOCO_GL={gl!r} is not a backend; set it to one of {', '.join(GL_BACKENDS)} "
+            "(egl or osmesa for offscreen rendering), or unset it to choose automatically"
+        )
     if not gl:
         if ctypes.util.find_library("EGL"):
             gl = "egl"

@@ -349,9 +349,17 @@ def random_targets(n: int, rng: np.random.Generator, t_end: float) -> list[Targe
             behaviour = "parked" if i % 3 == 2 else "drive"  # a third stand still
         speed = float(rng.uniform(15, 35) if air else rng.uniform(3, 14))
         d0 = float(rng.uniform(18, 50))
-        out.append(TargetConfig(unit=unit, behaviour=behaviour, speed_mps=speed, distance_m=[d0, d0 + 20.0],
-                                appear_s=float(rng.uniform(0.15, 0.85) * t_end), altitude_m=float(rng.uniform(8, 30)),
-                                crossing=bool(rng.random() < 0.7)))  # fmt: skip
+        out.append(
+            TargetConfig(
+                unit=unit,
+                behaviour=behaviour,
+                speed_mps=speed,
+                distance_m=[d0, d0 + 20.0],
+                appear_s=float(rng.uniform(0.15, 0.85) * t_end),
+                altitude_m=float(rng.uniform(8, 30)),
+                crossing=bool(rng.random() < 0.7),
+            )
+        )
     return out
 
 
@@ -414,10 +422,18 @@ def _clutter(
     place("conifer", n_con, lambda: np.array([rng.uniform(1.5, 2.8), 0.0, rng.uniform(7.0, 14.0)]))
     place("bush", w.bushes, lambda: rng.uniform([0.7, 0.7, 0.5], [2.0, 1.8, 1.2]))
     n_bld = (w.ruins + 1) // 2  # half the ruins are shells of buildings, half lone walls
-    place("ruin", n_bld, lambda: np.array([rng.uniform(3.0, 7.0), rng.uniform(3.0, 6.0), rng.uniform(2.5, 7.0)]),
-          spread=(12.0, 70.0))  # fmt: skip
-    place("wall", w.ruins - n_bld, lambda: np.array([rng.uniform(3.0, 9.0), rng.uniform(0.2, 0.35),
-                                                      rng.uniform(1.5, 5.0)]), spread=(8.0, 60.0))  # fmt: skip
+    place(
+        "ruin",
+        n_bld,
+        lambda: np.array([rng.uniform(3.0, 7.0), rng.uniform(3.0, 6.0), rng.uniform(2.5, 7.0)]),
+        spread=(12.0, 70.0),
+    )
+    place(
+        "wall",
+        w.ruins - n_bld,
+        lambda: np.array([rng.uniform(3.0, 9.0), rng.uniform(0.2, 0.35), rng.uniform(1.5, 5.0)]),
+        spread=(8.0, 60.0),
+    )
     if cfg.sampling.camouflage_occlusion:  # partial occluders between the agent and each target
         for tg in targets:
             t_app = float(np.clip(t_end / 2, 0, t_end))

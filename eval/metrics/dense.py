@@ -65,5 +65,9 @@ class DepthScore:
     def result(self) -> dict:
         if not self.n:
             return {"abs_rel": None, "rmse_m": None, "within_5pct": None, "coverage": 0.0}
-        return {"abs_rel": self.abs_rel / self.n, "rmse_m": float(np.sqrt(self.sq / self.n)),
-                "within_5pct": self.within / self.n, "coverage": self.n / max(self.n_gt, 1)}  # fmt: skip
+        return {
+            "abs_rel": self.abs_rel / self.n,
+            "rmse_m": float(np.sqrt(self.sq / self.n)),
+            "within_5pct": self.within / self.n,
+            "coverage": self.n / max(self.n_gt, 1),
+        }

@@ -60,8 +60,9 @@ def match_frame(gt: np.ndarray, pred: np.ndarray, min_iou: float = 0.5, min_gt_p
     return out, gt_ids, pred_ids
 
 
-def segmentation_scores(gt_frames, predictions, class_of: dict[int, int], min_iou: float = 0.5,
-                        min_gt_pixels: int = 50) -> dict:  # fmt: skip
+def segmentation_scores(
+    gt_frames, predictions, class_of: dict[int, int], min_iou: float = 0.5, min_gt_pixels: int = 50
+) -> dict:
     """Scores over frames. gt_frames: iterable of (frame, gt uint16 (H, W)); predictions: frame ->
     FramePrediction. class_of: GT instance id -> class id. Returns a dict (see module doc) with
     'ious' (every match's IoU, for the IoU curve)."""
@@ -133,8 +134,15 @@ def coco_map(coco_gt: dict, predictions, frames: list[int] | None = None) -> dic
             rle = mask_util.encode(np.asfortranarray(m.astype(np.uint8)))
             box = mask_util.toBbox(rle).tolist()
             rle["counts"] = rle["counts"].decode()
-            dets.append({"image_id": int(i), "category_id": int(cls), "segmentation": rle, "bbox": box,
-                         "score": float(pred.scores.get(tag, 1.0))})  # fmt: skip
+            dets.append(
+                {
+                    "image_id": int(i),
+                    "category_id": int(cls),
+                    "segmentation": rle,
+                    "bbox": box,
+                    "score": float(pred.scores.get(tag, 1.0)),
+                }
+            )
     out = {"map": 0.0, "map50": 0.0, "bbox_map": 0.0, "bbox_map50": 0.0, "detections": len(dets)}
     if not dets:
         return out

@@ -17,8 +17,13 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 
-def target_scores(gt: dict[str, np.ndarray], est: dict[str, np.ndarray], T_gt_est: np.ndarray | None = None,
-                  gate_m: float = 5.0, min_pixels: int = 1) -> dict:  # fmt: skip
+def target_scores(
+    gt: dict[str, np.ndarray],
+    est: dict[str, np.ndarray],
+    T_gt_est: np.ndarray | None = None,
+    gate_m: float = 5.0,
+    min_pixels: int = 1,
+) -> dict:
     """gt: columns of objects.csv; est: columns of targets.csv (sim.format.TARGET_COLUMNS)."""
     import motmetrics as mm
 
@@ -70,8 +75,11 @@ def target_scores(gt: dict[str, np.ndarray], est: dict[str, np.ndarray], T_gt_es
                 entry["length_m"] = float(np.linalg.norm(np.diff(p_gt[kg], axis=0), axis=1).sum())
         per_track.append(entry)
     mh = mm.metrics.create()
-    summ = mh.compute(acc, metrics=["mota", "motp", "idf1", "num_switches", "num_false_positives", "num_misses",
-                                    "num_objects"], name="run")  # fmt: skip
+    summ = mh.compute(
+        acc,
+        metrics=["mota", "motp", "idf1", "num_switches", "num_false_positives", "num_misses", "num_objects"],
+        name="run",
+    )
     row = summ.loc["run"]
 
     def _num(x):

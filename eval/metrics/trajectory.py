@@ -44,9 +44,14 @@ def ate(T_gt: np.ndarray, T_est: np.ndarray) -> dict:
     err = np.linalg.norm(p_gt - (p_est @ R.T + t), axis=1)
     A = np.eye(4)
     A[:3, :3], A[:3, 3] = R, t
-    return {"ate_rmse_m": float(np.sqrt(np.mean(err**2))), "ate_mean_m": float(err.mean()),
-            "ate_median_m": float(np.median(err)), "ate_max_m": float(err.max()), "errors_m": err,
-            "T_gt_est": A}  # fmt: skip
+    return {
+        "ate_rmse_m": float(np.sqrt(np.mean(err**2))),
+        "ate_mean_m": float(err.mean()),
+        "ate_median_m": float(np.median(err)),
+        "ate_max_m": float(err.max()),
+        "errors_m": err,
+        "T_gt_est": A,
+    }
 
 
 def rpe(T_gt: np.ndarray, T_est: np.ndarray, delta: int = 1) -> dict:
@@ -61,22 +66,35 @@ def rpe(T_gt: np.ndarray, T_est: np.ndarray, delta: int = 1) -> dict:
     et = np.linalg.norm(E[:, :3, 3], axis=1)
     er = rot_angle_deg(E[:, :3, :3])
     travelled = np.linalg.norm(dg[:, :3, 3], axis=1).sum()
-    return {"rpe_trans_m_per_frame": float(np.sqrt(np.mean(et**2))),
-            "rpe_rot_deg_per_frame": float(np.sqrt(np.mean(er**2))),
-            "rpe_trans_m_per_m": float(et.sum() / travelled) if travelled > 0 else None}  # fmt: skip
+    return {
+        "rpe_trans_m_per_frame": float(np.sqrt(np.mean(et**2))),
+        "rpe_rot_deg_per_frame": float(np.sqrt(np.mean(er**2))),
+        "rpe_trans_m_per_m": float(et.sum() / travelled) if travelled > 0 else None,
+    }
 
 
-def agent_scores(t_gt: np.ndarray, T_gt: np.ndarray, t_est: np.ndarray, T_est: np.ndarray,
-                 lost: np.ndarray | None = None) -> dict:  # fmt: skip
+def agent_scores(
+    t_gt: np.ndarray, T_gt: np.ndarray, t_est: np.ndarray, T_est: np.ndarray, lost: np.ndarray | None = None
+) -> dict:
     """ATE / RPE of an estimated trajectory against GT; ``lost`` (bool per estimate) marks frames
     the estimator reported lost: they stay in the ATE (the pose it output is what a user gets)."""
     ig, ie = associate(t_gt, t_est)
     if len(ig) < 3:
-        raise ValueError(f"only {len(ig)} estimated poses have a ground-truth time; the run and the sequence "
-                         "do not belong together")  # fmt: skip
+        raise ValueError(
+            f"only {len(ig)} estimated poses have a ground-truth time; the run and the sequence do not belong together"
+        )
     a = ate(T_gt[ig], T_est[ie])
     r = rpe(T_gt[ig], T_est[ie])
     frames_lost = int(len(t_gt) - len(ig)) + (int(np.sum(lost[ie])) if lost is not None else 0)
-    return {"ate_rmse_m": a["ate_rmse_m"], "ate_mean_m": a["ate_mean_m"], "ate_max_m": a["ate_max_m"],
-            **r, "frames_lost": frames_lost, "frames_scored": int(len(ig)), "path_length_m": path_length(T_gt),
-            "T_gt_est": a["T_gt_est"], "errors_m": a["errors_m"], "t_ns": t_gt[ig]}  # fmt: skip
+    return {
+        "ate_rmse_m": a["ate_rmse_m"],
+        "ate_mean_m": a["ate_mean_m"],
+        "ate_max_m": a["ate_max_m"],
+        **r,
+        "frames_lost": frames_lost,
+        "frames_scored": int(len(ig)),
+        "path_length_m": path_length(T_gt),
+        "T_gt_est": a["T_gt_est"],
+        "errors_m": a["errors_m"],
+        "t_ns": t_gt[ig],
+    }

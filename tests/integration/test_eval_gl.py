@@ -44,8 +44,9 @@ def make_run(seq, root, noise_m=0.0, seed=0, frames=None):
     for k in np.flatnonzero(obj["pixels"] > 0):
         p = A[:3, :3] @ [obj["x"][k], obj["y"][k], obj["z"][k]] + A[:3, 3]
         v = A[:3, :3] @ [obj["vx"][k], obj["vy"][k], obj["vz"][k]]
-        rows.append([obj["frame"][k], obj["t_ns"][k], 100 + obj["instance_id"][k], obj["class_id"][k], *p, *v,
-                     obj["moving"][k]])  # fmt: skip
+        rows.append(
+            [obj["frame"][k], obj["t_ns"][k], 100 + obj["instance_id"][k], obj["class_id"][k], *p, *v, obj["moving"][k]]
+        )
     fmt.write_csv(root / "targets.csv", fmt.TARGET_COLUMNS, rows)
     (root / "run.json").write_text(json.dumps({"frames": seq.n, "lost": [], "timing": {"slam_fps": 12.5}}))
     return root
@@ -87,11 +88,14 @@ def test_cli_eval_writes_json_with_the_contract_keys(seq, gt_priors, tmp_path, c
     text = capsys.readouterr().out
     assert "agent ATE RMSE" in text and "COCO segm mAP" in text
     r = json.loads(out.read_text())
-    need = {"agent": ["ate_rmse_m", "rpe_trans_m_per_m", "frames_lost", "path_length_m"],
-            "segmentation": ["class_accuracy", "miou", "iou_min", "iou_max", "map", "map50", "per_class"],
-            "flow": ["epe_px", "fl_all"], "depth": ["abs_rel"],
-            "targets": ["rmse_m", "velocity_rmse_mps", "moving_accuracy", "mota", "idf1"],
-            "timing": ["slam_fps", "priors_ms_per_frame"]}  # fmt: skip
+    need = {
+        "agent": ["ate_rmse_m", "rpe_trans_m_per_m", "frames_lost", "path_length_m"],
+        "segmentation": ["class_accuracy", "miou", "iou_min", "iou_max", "map", "map50", "per_class"],
+        "flow": ["epe_px", "fl_all"],
+        "depth": ["abs_rel"],
+        "targets": ["rmse_m", "velocity_rmse_mps", "moving_accuracy", "mota", "idf1"],
+        "timing": ["slam_fps", "priors_ms_per_frame"],
+    }
     for sec, keys in need.items():
         assert all(k in r[sec] for k in keys), (sec, set(keys) - set(r[sec]))
 

@@ -1,0 +1,64 @@
+"""A tiny training run: the loss falls, the checkpoint resumes, inference has the documented layout."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.gl
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    from sim.dataset import build
+
+    root = tmp_path_factory.mktemp("ds") / "tiny"
+    build(root, ["default"], sequences=3, frames=3, size=(320, 240), progress=False)
+    return root
+
+
+def test_train_resume_infer(tiny_data, tmp_path):
+    import torch
+
+    from perception.segmentation.infer import Segmenter, load_weights
+    from perception.segmentation.train import TrainConfig, train
+    from sim.dataset import sequences_of
+
+    torch.set_num_threads(2)
+    seqs = sequences_of(tiny_data, "train")
+    no_aug = {"flip": 0.0, "scale": [1.0, 1.0], "stretch": 0.0, "rotate_deg": 0.0, "zoom": 0.0, "color": 0.0}
+    cfg = TrainConfig(
+        steps=8, batch=2, lr=1e-3, warmup=1, log_every=1, checkpoint_every=4, augment=no_aug, data=str(tiny_data)
+    )
+    out = tmp_path / "run"
+    r = train(cfg, seqs, out, progress=False)
+    log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in log] == list(range(1, 9))
+    first, last = np.mean([x["loss"] for x in log[:2]]), np.mean([x["loss"] for x in log[-2:]])
+    assert last < 0.8 * first, (first, last)
+    for f in ("config.json", "checkpoint.pt", "loss_curve.png", "model.pt"):
+        assert (out / f).exists(), f
+    with pytest.raises(ValueError, match="--resume"):
+        train(cfg, seqs, out, progress=False)
+    cfg.steps = 10
+    r = train(cfg, seqs, out, resume=True, progress=False)
+    assert r["step"] == 10
+    log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in log][-2:] == [9, 10]
+    cfg.lr = 5e-4
+    with pytest.raises(ValueError, match="lr"):
+        train(cfg, seqs, out, resume=True, progress=False)
+    model, info = load_weights(out / "model.pt", "cpu")
+    assert info["step"] == 10 and info["preset"]["name"] == "cpu-small"
+    seg = Segmenter(model=model, score_thresh=0.0)
+    from sim import format as fmt
+
+    rgb = fmt.Sequence(seqs[0]).rgb(0)
+    labels, dets = seg(rgb)
+    assert labels.dtype == np.uint16 and labels.shape == rgb.shape[:2]
+    tags = set(np.unique(labels[labels > 0]).tolist())
+    assert tags == {d["id"] for d in dets}
+    for d in dets:
+        assert set(d) == {"id", "class_id", "score", "box_xyxy"} and 1 <= d["class_id"] <= 8 and len(d["box_xyxy"]) == 4
