@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes.util
 import os
+import sys
 
 import numpy as np
 
@@ -25,8 +26,21 @@ class RenderError(RuntimeError):
 GL_BACKENDS = ("egl", "osmesa", "glfw")
 
 
+def _block_triton() -> None:
+    """Keep triton (PyTorch's GPU kernel compiler) out of a process that renders with Mesa.
+
+    Mesa's llvmpipe and triton each load their own LLVM; whichever comes second crashes the
+    process (seen here: a segfault importing torchvision after an EGL context existed). Eager
+    PyTorch does not need triton, and torch treats a failed `import triton` as "not installed".
+    A process that imported triton first (torch before mujoco) is left alone: that order works.
+    """
+    if "triton" not in sys.modules:
+        sys.modules["triton"] = None  # makes `import triton` raise ImportError
+
+
 def choose_gl_backend() -> str:
     """Set MUJOCO_GL (and PYOPENGL_PLATFORM) before mujoco is imported; returns the backend."""
+    _block_triton()
     gl = os.environ.get("MUJOCO_GL")
     if gl and gl.lower() not in GL_BACKENDS:
         raise RenderError(
