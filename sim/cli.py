@@ -120,6 +120,47 @@ def cmd_train_seg(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_priors(a: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    weights = None if a.seg_weights == "none" else (a.seg_weights or None)
+    if weights is None and a.seg_weights != "none":
+        from perception.priors import DEFAULT_SEG_WEIGHTS
+
+        weights = DEFAULT_SEG_WEIGHTS
+    if weights is not None and not Path(weights).exists():
+        raise ValueError(
+            f"segmentation weights {weights} do not exist; train them with `bfm train-seg`, "
+            "or pass --seg-weights none for flow and stereo only"
+        )
+    if a.serve:
+        from perception.priors import PriorsComputer, sequence_frames
+        from perception.protocol import parse_address, serve
+        from sim.format import Sequence
+
+        seq = Sequence(a.seq)
+        parse_address(a.serve)
+        computer = PriorsComputer(seq.meta.K, seq.meta.baseline_m, weights, a.flow, flow_weights=a.flow_weights)
+
+        def frames(start: int):
+            for fp in sequence_frames(seq, computer):
+                if fp.frame >= start:
+                    yield fp
+
+        print(f"serving priors of {a.seq} on {a.serve} (Ctrl-C to stop)", flush=True)
+        n = serve(frames, seq.n, (seq.meta.width, seq.meta.height), a.serve, max_clients=a.clients)
+        print(f"served {n} client(s)")
+        return 0
+    from perception.priors import compute_priors
+
+    r = compute_priors(
+        a.seq, a.name, weights, a.flow, overwrite=a.overwrite, progress=not a.quiet, flow_weights=a.flow_weights
+    )
+    ms = ", ".join(f"{k} {v:.1f}" for k, v in r["timing_ms_per_frame"].items())
+    print(f"wrote {r['root']}: {r['frames']} frames; ms/frame: {ms}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bfm", description="battlefield metaverse testbed")
     sub = p.add_subparsers(dest="verb", required=True)
@@ -165,6 +206,17 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue the run in --out")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(fn=cmd_train_seg)
+    pr = sub.add_parser("priors", help="instance segmentation, optical flow and stereo depth of a sequence")
+    pr.add_argument("--seq", required=True, help="sequence folder")
+    pr.add_argument("--name", default="default", help="write to SEQ/priors/NAME")
+    pr.add_argument("--seg-weights", help="Mask R-CNN weights (default: the shipped CPU model; 'none' to skip)")
+    pr.add_argument("--flow", choices=["dis", "raft"], default="dis")
+    pr.add_argument("--flow-weights", help="RAFT weights (for --flow raft)")
+    pr.add_argument("--serve", metavar="HOST:PORT", help="stream the priors over TCP instead of writing files")
+    pr.add_argument("--clients", type=int, default=None, help="with --serve: stop after this many clients")
+    pr.add_argument("--overwrite", action="store_true", help="replace priors of the same name")
+    pr.add_argument("--quiet", action="store_true")
+    pr.set_defaults(fn=cmd_priors)
     e = sub.add_parser("eval", help="score priors and / or a SLAM run against the sequence's ground truth")
     e.add_argument("--seq", required=True, help="sequence folder (the ground truth)")
     e.add_argument("--run", help="run folder of `bfm slam` (trajectory.tum, targets.csv, run.json)")

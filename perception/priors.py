@@ -1,0 +1,215 @@
+"""Scene priors of a sequence: instance segmentation, dense optical flow, stereo depth.
+
+``PriorsComputer`` turns one frame (left, right and next left image) into the priors of that
+frame; ``compute_priors`` writes them for a whole sequence to ``<seq>/priors/<name>/`` in the
+layout of sim.format (instance/, detections/, flow/, depth/, priors.json with the settings and
+per-stage ms/frame). ``gt_priors_frame`` gives the ground-truth priors of a frame (instance
+masks with their classes and the GT flow; never depth, which SLAM always takes from stereo).
+
+Consumers read priors through one interface, :class:`PriorsSource`: from files
+(:class:`FilePriors`) or from the socket of `bfm priors --serve` (perception.protocol).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sim import format as fmt
+
+ASSETS = Path(__file__).resolve().parents[1] / "assets"
+DEFAULT_SEG_WEIGHTS = ASSETS / "models" / "seg-cpu-small.pt"
+
+
+@dataclass
+class FramePriors:
+    """Priors of frame i. instance: uint16 (H, W) tags or None; detections: [{"id", "class_id",
+    "score", "box_xyxy"}]; flow: float32 (H, W, 2) t -> t+1 or None (last frame); depth_m:
+    float32 (H, W) metres, 0 = unknown, or None."""
+
+    frame: int
+    t_ns: int
+    instance: np.ndarray | None = None
+    detections: list[dict] = field(default_factory=list)
+    flow: np.ndarray | None = None
+    depth_m: np.ndarray | None = None
+
+
+class PriorsSource:
+    """What SLAM reads: frames in order, ``get(i)`` -> FramePriors."""
+
+    n: int
+
+    def get(self, i: int) -> FramePriors:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+class FilePriors(PriorsSource):
+    """Priors written under <seq>/priors/<name>/ (missing kinds come back as None)."""
+
+    def __init__(self, seq: fmt.Sequence, name: str):
+        self.seq = seq
+        self.p = fmt.Priors(seq.root, name)
+        self.n = seq.n
+
+    def get(self, i: int) -> FramePriors:
+        fp = FramePriors(i, int(self.seq.t_ns[i]))
+        r = self.p.root
+        if (r / "instance" / fmt.frame_name(i, "png")).exists():
+            fp.instance = self.p.instance(i)
+            fp.detections = self.p.detections(i)
+        if (r / "flow" / fmt.frame_name(i, "flo")).exists():
+            fp.flow = self.p.flow(i)
+        if (r / "depth" / fmt.frame_name(i, "png")).exists():
+            fp.depth_m = self.p.depth_m(i, self.seq.meta.depth_scale_m)
+        return fp
+
+
+class GTPriors(PriorsSource):
+    """Ground-truth instance masks (with GT classes, score 1) and GT flow; no depth."""
+
+    def __init__(self, seq: fmt.Sequence):
+        self.seq = seq
+        self.n = seq.n
+
+    def get(self, i: int) -> FramePriors:
+        return gt_priors_frame(self.seq, i)
+
+
+def gt_priors_frame(seq: fmt.Sequence, i: int, min_pixels: int = 1) -> FramePriors:
+    inst = seq.instance(i)
+    ids, counts = np.unique(inst[inst > 0], return_counts=True)
+    dets = []
+    class_of = seq.meta.class_of
+    for j, c in zip(ids.tolist(), counts.tolist(), strict=True):
+        if c < min_pixels:
+            continue
+        ys, xs = np.nonzero(inst == j)
+        dets.append(
+            {
+                "id": j,
+                "class_id": class_of[j],
+                "score": 1.0,
+                "box_xyxy": [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)],
+            }
+        )
+    flow = seq.flow(i) if i < seq.n - 1 and "cam0/flow" in seq.modalities else None
+    return FramePriors(i, int(seq.t_ns[i]), inst, dets, flow, None)
+
+
+class PriorsComputer:
+    """Computes the priors of one frame; keeps per-stage timings (ms)."""
+
+    def __init__(
+        self,
+        K: np.ndarray,
+        baseline_m: float,
+        seg_weights: str | Path | None = DEFAULT_SEG_WEIGHTS,
+        flow: str = "dis",
+        device: str | None = None,
+        flow_weights: str | Path | None = None,
+    ):
+        from perception.flow.dis import DISFlow
+        from perception.stereo.sgm import SGMStereo
+
+        self.segmenter = None
+        if seg_weights is not None:
+            from perception.segmentation.infer import Segmenter
+
+            self.segmenter = Segmenter(seg_weights, device=device)
+        if flow == "dis":
+            self.flow = DISFlow()
+        elif flow == "raft":
+            from perception.flow.raft import RAFTFlow
+
+            self.flow = RAFTFlow(flow_weights, device=device)
+        else:
+            raise ValueError(f"unknown flow method '{flow}'; choose dis or raft")
+        self.flow_name = flow
+        self.stereo = SGMStereo(K[0, 0], baseline_m)
+        self.timings: dict[str, list[float]] = {"segmentation": [], "flow": [], "stereo": []}
+
+    def settings(self) -> dict:
+        return {
+            "segmentation": self.segmenter.info if self.segmenter else None,
+            "flow": self.flow_name,
+            "stereo": self.stereo.params.to_dict(),
+        }
+
+    def frame(self, i: int, t_ns: int, left: np.ndarray, right: np.ndarray | None, next_left: np.ndarray | None):
+        fp = FramePriors(i, t_ns)
+        if self.segmenter is not None:
+            t = time.perf_counter()
+            fp.instance, fp.detections = self.segmenter(left)
+            self.timings["segmentation"].append(1000 * (time.perf_counter() - t))
+        if next_left is not None:
+            t = time.perf_counter()
+            fp.flow = self.flow(left, next_left)
+            self.timings["flow"].append(1000 * (time.perf_counter() - t))
+        if right is not None:
+            t = time.perf_counter()
+            fp.depth_m = self.stereo(left, right)
+            self.timings["stereo"].append(1000 * (time.perf_counter() - t))
+        return fp
+
+    def ms_per_frame(self) -> dict[str, float]:
+        return {k: float(np.median(v)) for k, v in self.timings.items() if v}
+
+
+def sequence_frames(seq: fmt.Sequence, computer: PriorsComputer):
+    """Priors of every frame of a sequence, in order."""
+    for i in range(seq.n):
+        left = seq.rgb(i)
+        right = seq.rgb(i, 1) if "cam1/rgb" in seq.modalities else None
+        nxt = seq.rgb(i + 1) if i < seq.n - 1 else None
+        yield computer.frame(i, int(seq.t_ns[i]), left, right, nxt)
+
+
+def write_frame(root: Path, fp: FramePriors, max_range_m: float) -> None:
+    fmt.write_priors_frame(root, fp.frame, fp.instance, fp.detections, fp.flow, fp.depth_m, max_range_m)
+
+
+def compute_priors(
+    seq_dir: str | Path,
+    name: str = "default",
+    seg_weights: str | Path | None = DEFAULT_SEG_WEIGHTS,
+    flow: str = "dis",
+    overwrite: bool = False,
+    progress: bool = True,
+    device: str | None = None,
+    flow_weights: str | Path | None = None,
+) -> dict:
+    """Write the priors of a sequence; returns {"root", "frames", "timing_ms_per_frame"}."""
+    import shutil
+    import sys
+
+    seq = fmt.Sequence(seq_dir)
+    root = seq.root / "priors" / name
+    if root.exists() and any(root.iterdir()):
+        if not overwrite:
+            raise ValueError(f"{root} already holds priors; pass --overwrite to replace them, or choose another --name")
+        shutil.rmtree(root)
+    computer = PriorsComputer(seq.meta.K, seq.meta.baseline_m, seg_weights, flow, device, flow_weights)
+    max_range = float(seq.meta.raw.get("max_range_m", 300.0))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=seq.n, unit="frame", desc="priors", file=sys.stderr)
+    for fp in sequence_frames(seq, computer):
+        write_frame(root, fp, max_range)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    timing = computer.ms_per_frame()
+    meta = {"name": name, "sequence": str(seq.root), "settings": computer.settings(), "timing_ms_per_frame": timing}
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "priors.json").write_text(fmt.dumps_json(meta))
+    return {"root": str(root), "frames": seq.n, "timing_ms_per_frame": timing}

@@ -1,0 +1,68 @@
+"""Stereo depth by semi-global matching (OpenCV StereoSGBM) on the rectified pair.
+
+depth = fx * baseline / disparity (planar z, metres); 0 where there is no valid disparity. The
+default parameters were tuned on generated sequences (`python -m perception.stereo.tune SEQ`,
+numbers in the README), not guessed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SGMParams:
+    num_disparities: int = 96  # multiple of 16; at fx ~381 px and b = 0.4 m the nearest depth is ~1.6 m
+    block_size: int = 5
+    uniqueness: int = 10
+    speckle_window: int = 100
+    speckle_range: int = 2
+    disp12_max_diff: int = 1
+    mode: str = "sgbm3way"  # sgbm | sgbm3way | hh
+    min_disparity_px: float = 0.5  # below this the depth is too uncertain to report
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "sgbm3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "hh": cv2.STEREO_SGBM_MODE_HH}
+
+
+class SGMStereo:
+    """Callable: (left rgb uint8 (H, W, 3), right rgb) -> depth float32 (H, W) metres, 0 = none."""
+
+    def __init__(self, fx: float, baseline_m: float, params: SGMParams | None = None):
+        p = params or SGMParams()
+        if p.num_disparities % 16 or p.num_disparities <= 0:
+            raise ValueError(f"num_disparities must be a positive multiple of 16, got {p.num_disparities}")
+        if p.mode not in MODES:
+            raise ValueError(f"unknown SGM mode '{p.mode}'; choose one of {', '.join(MODES)}")
+        self.fx, self.baseline_m, self.params = float(fx), float(baseline_m), p
+        bs = p.block_size
+        self.matcher = cv2.StereoSGBM_create(
+            minDisparity=0,
+            numDisparities=p.num_disparities,
+            blockSize=bs,
+            P1=8 * bs * bs,
+            P2=32 * bs * bs,
+            disp12MaxDiff=p.disp12_max_diff,
+            uniquenessRatio=p.uniqueness,
+            speckleWindowSize=p.speckle_window,
+            speckleRange=p.speckle_range,
+            mode=MODES[p.mode],
+        )
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        gl = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
+        gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+        return self.matcher.compute(gl, gr).astype(np.float32) / 16.0
+
+    def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        d = self.disparity(left, right)
+        ok = d >= self.params.min_disparity_px
+        depth = np.zeros(d.shape, np.float32)
+        depth[ok] = self.fx * self.baseline_m / d[ok]
+        return depth
