@@ -161,6 +161,24 @@ def cmd_priors(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_flow(a: argparse.Namespace) -> int:
+    from perception.flow.raft import train_flow
+    from sim.dataset import sequences_of
+
+    r = train_flow(
+        sequences_of(a.data, "train"),
+        a.out,
+        steps=a.steps,
+        batch=a.batch,
+        lr=a.lr,
+        arch=a.arch,
+        resume=a.resume,
+        progress=not a.quiet,
+    )
+    print(f"\ntrained {r['step']} steps in {r['seconds']:.0f} s, last loss {r['loss']:.3f}; weights {a.out}/model.pt")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bfm", description="battlefield metaverse testbed")
     sub = p.add_subparsers(dest="verb", required=True)
@@ -217,6 +235,16 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--overwrite", action="store_true", help="replace priors of the same name")
     pr.add_argument("--quiet", action="store_true")
     pr.set_defaults(fn=cmd_priors)
+    tf = sub.add_parser("train-flow", help="train RAFT on the simulator's ground-truth flow (resumable)")
+    tf.add_argument("--data", required=True, help="dataset of `bfm dataset --modalities full`")
+    tf.add_argument("--out", required=True)
+    tf.add_argument("--arch", choices=["raft_small", "raft_large"], default="raft_small")
+    tf.add_argument("--steps", type=int, default=1000)
+    tf.add_argument("--batch", type=int, default=2)
+    tf.add_argument("--lr", type=float, default=4e-4)
+    tf.add_argument("--resume", action="store_true")
+    tf.add_argument("--quiet", action="store_true")
+    tf.set_defaults(fn=cmd_train_flow)
     e = sub.add_parser("eval", help="score priors and / or a SLAM run against the sequence's ground truth")
     e.add_argument("--seq", required=True, help="sequence folder (the ground truth)")
     e.add_argument("--run", help="run folder of `bfm slam` (trajectory.tum, targets.csv, run.json)")

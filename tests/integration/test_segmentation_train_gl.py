@@ -62,3 +62,17 @@ def test_train_resume_infer(tiny_data, tmp_path):
     assert tags == {d["id"] for d in dets}
     for d in dets:
         assert set(d) == {"id", "class_id", "score", "box_xyxy"} and 1 <= d["class_id"] <= 8 and len(d["box_xyxy"]) == 4
+
+
+def test_raft_trains_on_gt_flow_and_loads(seq_dir, tmp_path):
+    from perception.flow.raft import RAFTFlow, train_flow
+    from sim import format as fmt
+
+    r = train_flow([seq_dir], tmp_path / "raft", steps=2, batch=1, crop=(128, 128), iterations=2, progress=False)
+    assert r["step"] == 2 and np.isfinite(r["loss"])
+    f = RAFTFlow(tmp_path / "raft" / "model.pt", device="cpu", iterations=2)
+    seq = fmt.Sequence(seq_dir)
+    flow = f(seq.rgb(0), seq.rgb(1))
+    assert flow.shape == (480, 640, 2) and flow.dtype == np.float32
+    with pytest.raises(FileNotFoundError, match="train-flow"):
+        RAFTFlow(tmp_path / "missing.pt")
