@@ -175,7 +175,7 @@ def format_report(r: dict) -> str:
     return "\n".join([head] + [f"  {k:<{width}}  {v}" for k, v in rows])
 
 
-def score_segmenter(predict, sequences: list[Path], max_frames: int = 60) -> dict:
+def score_segmenter(predict, sequences: list[Path], max_frames: int = 60, keep_ious: bool = False) -> dict:
     """Segmentation scores and COCO mAP of ``predict`` (rgb -> (labels, detections)) on frames
     spread evenly over the given sequences (at most ``max_frames`` in all). COCO image ids are
     made unique across sequences (sequence k, frame i -> k * 1_000_000 + i)."""
@@ -211,5 +211,6 @@ def score_segmenter(predict, sequences: list[Path], max_frames: int = 60) -> dic
     seg = segmentation_scores(gts, preds, class_of)
     seg.update(coco_map(coco, preds, sorted(preds)))
     seg["frames_scored"] = len(preds)
-    seg.pop("ious")
+    if not keep_ious:
+        seg.pop("ious")
     return seg
