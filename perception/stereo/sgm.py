@@ -16,8 +16,8 @@ import numpy as np
 @dataclass(frozen=True)
 class SGMParams:
     num_disparities: int = 96  # multiple of 16; at fx ~381 px and b = 0.4 m the nearest depth is ~1.6 m
-    block_size: int = 5
-    uniqueness: int = 10
+    block_size: int = 3
+    uniqueness: int = 15
     speckle_window: int = 100
     speckle_range: int = 2
     disp12_max_diff: int = 1
