@@ -179,6 +179,19 @@ def cmd_train_flow(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_slam(a: argparse.Namespace) -> int:
+    from perception.slam.system import SlamConfig, run_slam
+
+    cfg = SlamConfig(mode=a.mode, imu=a.imu, use_flow=not a.no_flow, use_masks=not a.no_masks)
+    r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite)
+    ms = r["timing"]["per_stage_ms"]
+    print(
+        f"wrote {a.out}: {r['frames']} frames, {r['frames_lost']} lost, {r['timing']['slam_fps']:.1f} frames/s "
+        f"(ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()) + ")"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bfm", description="battlefield metaverse testbed")
     sub = p.add_subparsers(dest="verb", required=True)
@@ -245,6 +258,17 @@ def build_parser() -> argparse.ArgumentParser:
     tf.add_argument("--resume", action="store_true")
     tf.add_argument("--quiet", action="store_true")
     tf.set_defaults(fn=cmd_train_flow)
+    sl = sub.add_parser("slam", help="dynamic visual-inertial SLAM over a sequence")
+    sl.add_argument("--seq", required=True)
+    sl.add_argument("--out", required=True, help="run folder")
+    sl.add_argument("--priors", default="gt", help="gt (GT masks + flow), a priors name, or socket:HOST:PORT")
+    sl.add_argument("--mode", choices=["full", "static"], default="full")
+    sl.add_argument("--imu", choices=["loose", "off"], default="loose", help="IMU coupling (tight: not built yet)")
+    sl.add_argument("--no-flow", action="store_true", help="ablation: descriptor matching instead of flow")
+    sl.add_argument("--no-masks", action="store_true", help="ablation: no instance masks (no targets)")
+    sl.add_argument("--overwrite", action="store_true")
+    sl.add_argument("--quiet", action="store_true")
+    sl.set_defaults(fn=cmd_slam)
     e = sub.add_parser("eval", help="score priors and / or a SLAM run against the sequence's ground truth")
     e.add_argument("--seq", required=True, help="sequence folder (the ground truth)")
     e.add_argument("--run", help="run folder of `bfm slam` (trajectory.tum, targets.csv, run.json)")

@@ -110,7 +110,8 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     if resume and cfg_path.exists():
         old = json.loads(cfg_path.read_text())
-        diff = [k for k in old if k not in ("steps",) and old[k] != asdict(cfg).get(k)]
+        now = json.loads(json.dumps(asdict(cfg)))  # tuples as JSON lists, like the saved file
+        diff = [k for k in old if k not in ("steps",) and old[k] != now.get(k)]
         if diff:
             raise ValueError(f"{cfg_path}: --resume with other settings ({', '.join(diff)}); only --steps may change")
     cfg_path.write_text(json.dumps(asdict(cfg), indent=1, sort_keys=True) + "\n")

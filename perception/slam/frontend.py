@@ -1,0 +1,229 @@
+"""Tracking front end: ORB features with stereo depth, flow-guided association, PnP + RANSAC and
+Levenberg-Marquardt refinement of the camera pose on SE(3) (paper eq. 2-4).
+
+Frames are in the OpenCV camera convention. ``T_c1_c0`` maps points of camera frame k-1 into
+camera frame k (so X_k = X_{k-1} T_c1_c0^-1 in world terms).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from sim.geometry import make_T, so3_exp, so3_log
+
+
+@dataclass
+class Features:
+    """Keypoints of one left image: pixel positions (N, 2), ORB descriptors (N, 32) uint8,
+    planar depth (N,) m (0 = none), and the instance tag under each (0 = background)."""
+
+    uv: np.ndarray
+    desc: np.ndarray
+    depth: np.ndarray
+    tag: np.ndarray
+
+
+def extract(left_rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray | None, orb) -> Features:
+    gray = cv2.cvtColor(left_rgb, cv2.COLOR_RGB2GRAY)
+    kps, desc = orb.detectAndCompute(gray, None)
+    if desc is None or not kps:
+        return Features(np.zeros((0, 2)), np.zeros((0, 32), np.uint8), np.zeros(0), np.zeros(0, np.int64))
+    uv = np.array([k.pt for k in kps], np.float64)
+    ij = np.clip(np.rint(uv).astype(int), 0, [gray.shape[1] - 1, gray.shape[0] - 1])
+    d = depth_m[ij[:, 1], ij[:, 0]].astype(np.float64)
+    tag = labels[ij[:, 1], ij[:, 0]].astype(np.int64) if labels is not None else np.zeros(len(uv), np.int64)
+    return Features(uv, desc, d, tag)
+
+
+def backproject(K: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+    return np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z])
+
+
+def sample_flow(flow: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear sample of a flow field at sub-pixel positions uv (N, 2)."""
+    m = cv2.remap(
+        flow,
+        uv[:, 0].astype(np.float32).reshape(-1, 1),
+        uv[:, 1].astype(np.float32).reshape(-1, 1),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return m.reshape(-1, 2).astype(np.float64)
+
+
+def flow_matches(prev: Features, cur: Features, flow: np.ndarray, radius: float = 2.5, max_hamming: int = 64):
+    """Associate keypoints of k-1 with frame k by the dense flow (eq. 4): each predicted position
+    C_{k-1} + Phi snaps to the best-matching ORB keypoint of frame k within ``radius`` px if its
+    descriptor agrees, else keeps the flow position. Returns (idx_prev, uv_k, snapped)."""
+    pred = prev.uv + sample_flow(flow, prev.uv)
+    H, W = flow.shape[:2]
+    inside = (pred[:, 0] >= 0) & (pred[:, 0] <= W - 1) & (pred[:, 1] >= 0) & (pred[:, 1] <= H - 1)
+    idx = np.flatnonzero(inside)
+    uv = pred[idx].copy()
+    snapped = np.zeros(len(idx), bool)
+    if len(cur.uv) and len(idx):
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(cur.uv)
+        cand = tree.query_ball_point(uv, radius)
+        for n, (i, c) in enumerate(zip(idx, cand, strict=True)):
+            if not c:
+                continue
+            c = np.asarray(c)
+            ham = np.unpackbits(np.bitwise_xor(cur.desc[c], prev.desc[i]), axis=1).sum(1)
+            b = int(np.argmin(ham))
+            if ham[b] <= max_hamming:
+                uv[n] = cur.uv[c[b]]
+                snapped[n] = True
+    return idx, uv, snapped
+
+
+def descriptor_matches(prev: Features, cur: Features, ratio: float = 0.8):
+    """Brute-force Hamming matching with Lowe's ratio test (the no-flow path)."""
+    if len(prev.uv) < 2 or len(cur.uv) < 2:
+        return np.zeros(0, int), np.zeros((0, 2))
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    pairs = bf.knnMatch(prev.desc, cur.desc, k=2)
+    idx, uv = [], []
+    for p in pairs:
+        if len(p) == 2 and p[0].distance < ratio * p[1].distance:
+            idx.append(p[0].queryIdx)
+            uv.append(cur.uv[p[0].trainIdx])
+    return np.array(idx, int), np.array(uv, float).reshape(-1, 2)
+
+
+def pnp(
+    K: np.ndarray,
+    P: np.ndarray,
+    uv: np.ndarray,
+    T_guess: np.ndarray | None = None,
+    reproj_px: float = 2.0,
+    iters: int = 200,
+    seed: int = 0,
+):
+    """T (4x4, maps P's frame into the camera) and inlier mask from 3D points P (N, 3) and their
+    pixels uv (N, 2): RANSAC on P3P, then LM refinement on the inliers."""
+    if len(P) < 6:
+        return None, np.zeros(len(P), bool)
+    cv2.setRNGSeed(seed)
+    guess = T_guess is not None
+    rvec = cv2.Rodrigues(T_guess[:3, :3])[0] if guess else None
+    tvec = T_guess[:3, 3].reshape(3, 1).copy() if guess else None
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        P.astype(np.float64),
+        uv.astype(np.float64),
+        K,
+        None,
+        rvec,
+        tvec,
+        useExtrinsicGuess=guess,
+        iterationsCount=iters,
+        reprojectionError=reproj_px,
+        confidence=0.999,
+        flags=cv2.SOLVEPNP_ITERATIVE if guess else cv2.SOLVEPNP_AP3P,
+    )
+    if not ok or inl is None or len(inl) < 6:
+        return None, np.zeros(len(P), bool)
+    mask = np.zeros(len(P), bool)
+    mask[inl.ravel()] = True
+    T = make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
+    T = refine_lm(K, P[mask], uv[mask], T)
+    err = reprojection_errors(K, P, uv, T)
+    return T, err < reproj_px
+
+
+def reprojection_errors(K, P, uv, T) -> np.ndarray:
+    X = P @ T[:3, :3].T + T[:3, 3]
+    z = np.maximum(X[:, 2], 1e-6)
+    proj = np.column_stack([K[0, 0] * X[:, 0] / z + K[0, 2], K[1, 1] * X[:, 1] / z + K[1, 2]])
+    e = np.linalg.norm(proj - uv, axis=1)
+    return np.where(X[:, 2] > 1e-6, e, np.inf)
+
+
+def refine_lm(K, P, uv, T, iters: int = 10, huber_px: float = 1.5, prior: tuple | None = None) -> np.ndarray:
+    """Levenberg-Marquardt on SE(3), left-perturbation T <- Exp(xi) T, Huber-weighted pixel errors.
+    ``prior``: optional (T_prior, information 6x6 on (rho, phi)) pulling the pose towards T_prior
+    (the IMU prediction)."""
+    fx, fy = K[0, 0], K[1, 1]
+    lam = 1e-3
+    for _ in range(iters):
+        X = P @ T[:3, :3].T + T[:3, 3]
+        z = X[:, 2]
+        ok = z > 1e-3
+        Xo, zo = X[ok], z[ok]
+        r = np.column_stack([fx * Xo[:, 0] / zo + K[0, 2], fy * Xo[:, 1] / zo + K[1, 2]]) - uv[ok]
+        # d pixel / d point (camera frame), d point / d xi = [I, -[X]x]
+        J = np.zeros((len(Xo), 2, 6))
+        J[:, 0, 0] = fx / zo
+        J[:, 0, 2] = -fx * Xo[:, 0] / zo**2
+        J[:, 1, 1] = fy / zo
+        J[:, 1, 2] = -fy * Xo[:, 1] / zo**2
+        dpx = J[:, :, :3].copy()
+        for a in range(3):  # rotation columns: dpx @ (-[X]x e_a) = dpx @ (e_a x X)
+            e = np.zeros(3)
+            e[a] = 1
+            J[:, :, 3 + a] = np.einsum("nij,nj->ni", dpx, np.cross(e, Xo))
+        n = np.linalg.norm(r, axis=1)
+        w = np.where(n <= huber_px, 1.0, huber_px / np.maximum(n, 1e-12))
+        Jf = J.reshape(-1, 6)
+        wf = np.repeat(w, 2)
+        H = Jf.T @ (Jf * wf[:, None])
+        g = Jf.T @ (wf * r.reshape(-1))
+        cost = float(np.sum(w * n**2))
+        if prior is not None:
+            Tp, info = prior
+            d = se3_log(Tp @ np.linalg.inv(T))  # error of T w.r.t. the prior, left-perturbation
+            H = H + info
+            g = g - info @ d
+            cost += float(d @ info @ d)
+        xi = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), -g)
+        T_new = se3_exp(xi) @ T
+        if _cost(K, P, uv, T_new, huber_px, prior) < cost:
+            T, lam = T_new, lam * 0.3
+            if np.linalg.norm(xi) < 1e-10:
+                break
+        else:
+            lam *= 10
+    return T
+
+
+def _cost(K, P, uv, T, huber_px, prior) -> float:
+    e = reprojection_errors(K, P, uv, T)
+    e = e[np.isfinite(e)]
+    w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12))
+    c = float(np.sum(w * e**2))
+    if prior is not None:
+        d = se3_log(prior[0] @ np.linalg.inv(T))
+        c += float(d @ prior[1] @ d)
+    return c
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """(rho, phi) -> 4x4, first-order coupling of translation (adequate for small steps)."""
+    rho, phi = xi[:3], xi[3:]
+    R = so3_exp(phi)
+    th = np.linalg.norm(phi)
+    if th < 1e-9:
+        V = np.eye(3)
+    else:
+        A = _skew(phi / th)
+        V = np.eye(3) + (1 - np.cos(th)) / th * A + (th - np.sin(th)) / th * (A @ A)
+    return make_T(R, V @ rho)
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    phi = so3_log(T[:3, :3])
+    th = np.linalg.norm(phi)
+    if th < 1e-9:
+        V = np.eye(3)
+    else:
+        A = _skew(phi / th)
+        V = np.eye(3) + (1 - np.cos(th)) / th * A + (th - np.sin(th)) / th * (A @ A)
+    return np.concatenate([np.linalg.solve(V, T[:3, 3]), phi])
+
+
+def _skew(v):
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])

@@ -1,0 +1,178 @@
+"""Dynamic objects: the moving-object test by scene flow (eq. 7), persistent tracks, class by
+vote, centroid position and velocity in the world frame.
+
+Scene flow of a pixel of frame k-1: its 3D world point from the stereo depth and the camera pose
+at k-1, minus the world point of the pixel it flows to at k (depth at k, camera pose at k). A
+static structure has zero scene flow. A target is *moving* when more than ``moving_share``
+(50 %) of its sampled mask pixels have a scene flow above ``threshold_m`` (0.15 m per frame
+interval, i.e. 1.5 m/s at 10 Hz; the paper's 0.15 with its unit made explicit). Stereo depth is
+noisy (sigma_z = z^2 sigma_d / (f b), about 2 m at 40 m here), so the component of the scene flow
+along the viewing ray must also exceed three times its noise; across the ray the flow is precise.
+
+Position: the median of the target's visible 3D points, pushed back along the viewing direction
+by half the class's typical depth (the visible surface is in front of the rigid-body centre).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from perception.slam.frontend import sample_flow
+
+#: typical half size (m) of each class seen from the side: the visible surface's offset from the centre
+HALF_DEPTH_M = {1: 1.3, 2: 1.7, 3: 1.3, 4: 1.0, 5: 0.4, 6: 0.9, 7: 1.3, 8: 1.25}
+
+
+@dataclass
+class Track:
+    id: int
+    votes: Counter = field(default_factory=Counter)
+    history: list = field(default_factory=list)  # (frame, t_s, position (3,))
+    last_mask: np.ndarray | None = None
+    last_frame: int = -1
+    moving_votes: list = field(default_factory=list)
+
+    @property
+    def class_id(self) -> int:
+        return self.votes.most_common(1)[0][0]
+
+    def velocity(self, window_s: float = 0.6) -> np.ndarray:
+        """Least-squares slope of the recent positions (m/s), 0 with fewer than 2."""
+        if len(self.history) < 2:
+            return np.zeros(3)
+        t_last = self.history[-1][1]
+        pts = [(t, p) for _, t, p in self.history if t_last - t <= window_s]
+        if len(pts) < 2:
+            pts = [(t, p) for _, t, p in self.history[-2:]]
+        t = np.array([x[0] for x in pts])
+        P = np.array([x[1] for x in pts])
+        tc = t - t.mean()
+        return (tc[:, None] * (P - P.mean(0))).sum(0) / max((tc**2).sum(), 1e-9)
+
+
+def scene_flow_moving(
+    mask: np.ndarray,
+    depth0: np.ndarray,
+    depth1: np.ndarray,
+    flow: np.ndarray,
+    K: np.ndarray,
+    T_w_c0: np.ndarray,
+    T_w_c1: np.ndarray,
+    threshold_m: float = 0.15,
+    share: float = 0.5,
+    max_pixels: int = 400,
+    rng=None,
+    baseline_m: float = 0.0,
+    disparity_sigma_px: float = 0.25,
+) -> tuple[bool | None, float]:
+    """(moving, share of pixels above the threshold) of one mask; None when too few pixels have
+    depth at both ends."""
+    ys, xs = np.nonzero(mask & (depth0 > 0))
+    if len(xs) < 10:
+        return None, 0.0
+    if len(xs) > max_pixels:
+        sel = (rng or np.random.default_rng(0)).choice(len(xs), max_pixels, replace=False)
+        ys, xs = ys[sel], xs[sel]
+    uv0 = np.column_stack([xs, ys]).astype(np.float64)
+    uv1 = uv0 + sample_flow(flow, uv0)
+    H, W = depth1.shape
+    inside = (uv1[:, 0] >= 0) & (uv1[:, 0] <= W - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= H - 1)
+    ij = np.clip(np.rint(uv1).astype(int), 0, [W - 1, H - 1])
+    z1 = depth1[ij[:, 1], ij[:, 0]]
+    ok = inside & (z1 > 0)
+    if ok.sum() < 10:
+        return None, 0.0
+    z0 = depth0[ys[ok], xs[ok]]
+
+    def world(uv, z, T):
+        P = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z])
+        return P @ T[:3, :3].T + T[:3, 3]
+
+    P1 = world(uv1[ok], z1[ok], T_w_c1)
+    d = P1 - world(uv0[ok], z0, T_w_c0)  # scene flow (eq. 7), world frame, m per frame interval
+    # stereo measures depth far less precisely than the image position: split the scene flow into
+    # its part along the viewing ray and across it, and hold the ray part to the depth noise
+    ray = P1 - T_w_c1[:3, 3]
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    along_signed = (d * ray).sum(1)
+    across = np.linalg.norm(d - along_signed[:, None] * ray, axis=1)
+    z = np.maximum(z0, z1[ok])
+    sigma_z = z * z * disparity_sigma_px / (K[0, 0] * baseline_m) if baseline_m > 0 else np.zeros_like(z)
+    exceed = (across > threshold_m) | (np.abs(along_signed) > np.maximum(threshold_m, 3.0 * np.sqrt(2.0) * sigma_z))
+    s = float(exceed.mean())
+    return s > share, s
+
+
+def centroid(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, T_w_c: np.ndarray, class_id: int):
+    """World position of the target's centre from its visible points, or None."""
+    ys, xs = np.nonzero(mask & (depth > 0))
+    if len(xs) < 5:
+        return None
+    z = depth[ys, xs]
+    zm = np.median(z)
+    keep = np.abs(z - zm) < max(3.0, 0.15 * zm)  # drop background leaking through the mask edge
+    if keep.sum() < 5:
+        return None
+    P = np.column_stack([(xs[keep] - K[0, 2]) / K[0, 0] * z[keep], (ys[keep] - K[1, 2]) / K[1, 1] * z[keep], z[keep]])
+    c = np.median(P, axis=0)
+    ray = c / np.linalg.norm(c)
+    c = c + ray * HALF_DEPTH_M.get(class_id, 1.0)
+    return T_w_c[:3, :3] @ c + T_w_c[:3, 3]
+
+
+def warp_mask(mask: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """The mask moved forward by its flow (nearest pixel), for association with frame k."""
+    ys, xs = np.nonzero(mask)
+    out = np.zeros_like(mask)
+    if not len(xs):
+        return out
+    f = flow[ys, xs]
+    u = np.clip(np.rint(xs + f[:, 0]).astype(int), 0, mask.shape[1] - 1)
+    v = np.clip(np.rint(ys + f[:, 1]).astype(int), 0, mask.shape[0] - 1)
+    out[v, u] = True
+    return out
+
+
+class Tracker:
+    """Persistent track ids: each instance of frame k takes the track whose flow-warped mask of
+    frame k-1 overlaps it most (IoU >= ``min_iou``, Hungarian); else a new track."""
+
+    def __init__(self, min_iou: float = 0.2, max_gap: int = 5):
+        self.tracks: dict[int, Track] = {}
+        self.next_id = 1
+        self.min_iou = min_iou
+        self.max_gap = max_gap
+
+    def associate(self, frame: int, masks: dict[int, np.ndarray], flow_prev: np.ndarray | None) -> dict[int, Track]:
+        from scipy.optimize import linear_sum_assignment
+
+        live = [t for t in self.tracks.values() if frame - t.last_frame <= self.max_gap and t.last_mask is not None]
+        tags = list(masks)
+        M = np.zeros((len(tags), len(live)))
+        for b, t in enumerate(live):
+            prev = t.last_mask
+            if flow_prev is not None and t.last_frame == frame - 1:
+                prev = warp_mask(prev, flow_prev)
+            for a, tag in enumerate(tags):
+                inter = np.logical_and(prev, masks[tag]).sum()
+                if inter:
+                    M[a, b] = inter / np.logical_or(prev, masks[tag]).sum()
+        out: dict[int, Track] = {}
+        if M.size:
+            ra, rb = linear_sum_assignment(-M)
+            for a, b in zip(ra, rb, strict=True):
+                if M[a, b] >= self.min_iou:
+                    out[tags[a]] = live[b]
+        for tag in tags:
+            if tag not in out:
+                t = Track(self.next_id)
+                self.next_id += 1
+                self.tracks[t.id] = t
+                out[tag] = t
+        for tag, t in out.items():
+            t.last_mask = masks[tag]
+            t.last_frame = frame
+        return out

@@ -1,0 +1,343 @@
+"""`bfm slam`: dynamic-object-aware visual-inertial SLAM over a sequence, writing the run output.
+
+Per frame k: ORB features on the left image with depth from the stereo pair (SGBM, never ground
+truth); keypoints inside instance masks of moving targets are dynamic, the rest static; static
+points of frame k-1 are carried to frame k by the dense flow (eq. 4) and snapped to ORB
+keypoints; the camera pose comes from PnP + RANSAC, refined by Levenberg-Marquardt on SE(3)
+with, in loose IMU mode, a soft prior from the GTSAM-preintegrated IMU prediction. A frame whose
+visual tracking fails is reported lost and carried by the IMU (or a constant-velocity model).
+Targets: the scene-flow moving test (eq. 7), persistent tracks, class by vote, world position
+and velocity.
+
+Modes: ``full`` (masks, flow, IMU, targets) and ``static`` (the static-world baseline in the
+spirit of ORB-SLAM2 stereo: descriptor matching only, no masks, no flow, no IMU, no targets).
+The ablations switch single parts off (``use_flow``, ``use_masks``, ``imu="off"``).
+
+Run output (DESIGN.md): trajectory.tum (T_world_cam0, world = gravity-aligned once the IMU is
+initialised, origin at the first camera), targets.csv, map.ply, run.json.
+Not built yet: the tightly coupled IMU mode and the GTSAM sliding-window back end (issue 4).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from perception.priors import FilePriors, GTPriors, PriorsSource
+from perception.slam import frontend as fe
+from perception.slam.imu import ImuStream, gravity_alignment, init_gravity_velocity, predict, preint_params
+from perception.slam.objects import Tracker, centroid, scene_flow_moving
+from perception.stereo.sgm import SGMStereo
+from sim import format as fmt
+from sim.geometry import inv_T
+
+
+@dataclass
+class SlamConfig:
+    mode: str = "full"  # full | static
+    imu: str = "loose"  # loose | off
+    use_flow: bool = True
+    use_masks: bool = True
+    orb_features: int = 1500
+    max_depth_m: float = 60.0  # stereo depth beyond this is too noisy for pose estimation
+    min_inliers: int = 15
+    reproj_px: float = 2.0
+    init_frames: int = 10
+    moving_threshold_m: float = 0.15  # scene flow per frame interval (m)
+    moving_share: float = 0.5
+    imu_prior_sigma_m: float = 0.05
+    imu_prior_sigma_deg: float = 0.3
+    map_every: int = 5
+    seed: int = 0
+
+    def resolved(self) -> SlamConfig:
+        if self.mode not in ("full", "static"):
+            raise ValueError(f"mode must be full or static, got {self.mode!r}")
+        if self.imu not in ("loose", "off"):
+            raise ValueError(f"imu must be loose or off (the tight mode is not built yet), got {self.imu!r}")
+        if self.mode == "static":
+            return SlamConfig(**{**asdict(self), "imu": "off", "use_flow": False, "use_masks": False})
+        return self
+
+
+class DynamicSLAM:
+    def __init__(self, seq: fmt.Sequence, priors: PriorsSource | None, cfg: SlamConfig):
+        self.seq, self.priors, self.cfg = seq, priors, cfg.resolved()
+        self.K = seq.meta.K
+        self.stereo = SGMStereo(self.K[0, 0], seq.meta.baseline_m)
+        self.orb = cv2.ORB_create(nfeatures=self.cfg.orb_features)
+        self.T_cam_body = inv_T(seq.meta.T_body_cam0)
+        self.X: list[np.ndarray] = []  # T_world_cam0 per frame
+        self.lost: list[int] = []
+        self.timing = defaultdict(list)
+        self.tracker = Tracker()
+        self.rows: list[list] = []
+        self.map_pts: list[np.ndarray] = []
+        self.imu_on = self.cfg.imu != "off"
+        if self.imu_on:
+            self.imu = ImuStream(seq.imu())
+            self.params = preint_params(seq.meta.raw.get("imu_noise", {}))
+        self.imu_ready = False
+        self.v = np.zeros(3)
+        self.pims: list = []
+        self.init_start = 0
+        self.assoc: dict[int, dict] = {}  # frame -> {tag: Track} of the last two frames
+        self.moving: dict[int, list[bool]] = defaultdict(list)  # track id -> recent moving tests
+
+    # ------------------------------------------------------------------ helpers
+    def _tic(self):
+        return time.perf_counter()
+
+    def _toc(self, name, t):
+        self.timing[name].append(1000 * (time.perf_counter() - t))
+
+    def _align_world(self, A: np.ndarray) -> None:
+        self.X = [A @ x for x in self.X]
+        for t in self.tracker.tracks.values():
+            t.history = [(f, ts, A[:3, :3] @ p) for f, ts, p in t.history]
+        for r in self.rows:
+            r[4:7] = list(A[:3, :3] @ np.array(r[4:7]))
+            r[7:10] = list(A[:3, :3] @ np.array(r[7:10]))
+        self.map_pts = [P @ A[:3, :3].T for P in self.map_pts]
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, progress: bool = True) -> dict:
+        seq, cfg = self.seq, self.cfg
+        prev = None
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=seq.n, unit="frame", desc=f"slam {cfg.mode}", file=sys.stderr)
+        t_all = self._tic()
+        for k in range(seq.n):
+            t0 = self._tic()
+            left = seq.rgb(k)
+            right = seq.rgb(k, 1)
+            pri = self.priors.get(k) if self.priors is not None else None
+            self._toc("read", t0)
+            t = self._tic()
+            depth = pri.depth_m if pri is not None and pri.depth_m is not None else self.stereo(left, right)
+            self._toc("stereo", t)
+            labels = pri.instance if (pri is not None and cfg.use_masks) else None
+            t = self._tic()
+            feats = fe.extract(left, depth, labels, self.orb)
+            self._toc("features", t)
+            t = self._tic()
+            if k == 0:
+                X = np.eye(4)
+            else:
+                X = self._track(k, prev, feats)
+            self.X.append(X)
+            self._toc("pose", t)
+            if self.imu_on and k > 0:
+                self._imu_update(k)
+            t = self._tic()
+            if labels is not None and pri is not None:
+                self._objects(k, pri, labels, depth, prev)
+            self._toc("objects", t)
+            prev = {
+                "feats": feats,
+                "depth": depth,
+                "labels": labels,
+                "flow": pri.flow if pri is not None else None,
+                "dets": pri.detections if pri is not None else [],
+            }
+            self._toc("total", t0)
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        secs = time.perf_counter() - t_all
+        return {"frames": seq.n, "lost": self.lost, "seconds": secs, "fps": seq.n / max(secs, 1e-9)}
+
+    def _track(self, k: int, prev: dict, feats: fe.Features) -> np.ndarray:
+        cfg = self.cfg
+        X_prev = self.X[-1]
+        p = prev["feats"]
+        static_tags = {0} | self._static_tags(k - 1)
+        sel = (p.depth > 0.5) & (p.depth < cfg.max_depth_m) & np.isin(p.tag, list(static_tags))
+        sub = fe.Features(p.uv[sel], p.desc[sel], p.depth[sel], p.tag[sel])
+        if cfg.use_flow and prev["flow"] is not None:
+            idx, uv, _ = fe.flow_matches(sub, feats, prev["flow"])
+        else:
+            idx, uv = fe.descriptor_matches(sub, feats)
+        P = fe.backproject(self.K, sub.uv[idx], sub.depth[idx]) if len(idx) else np.zeros((0, 3))
+        guess, imu_pred = self._predict(k)
+        T, inl = fe.pnp(self.K, P, uv, guess, cfg.reproj_px, seed=cfg.seed + k)
+        if T is None or inl.sum() < cfg.min_inliers:
+            self.lost.append(k)
+            return X_prev @ inv_T(guess)
+        if imu_pred is not None:
+            info = np.diag([1 / cfg.imu_prior_sigma_m**2] * 3 + [1 / np.radians(cfg.imu_prior_sigma_deg) ** 2] * 3)
+            T = fe.refine_lm(self.K, P[inl], uv[inl], T, prior=(imu_pred, info))
+        X = X_prev @ inv_T(T)
+        if k % cfg.map_every == 0:
+            self.map_pts.append(P[inl] @ X_prev[:3, :3].T + X_prev[:3, 3])
+        return X
+
+    def _predict(self, k: int):
+        """(guess of T_ck_ck-1, the IMU's prediction of it or None)."""
+        X_prev = self.X[-1]
+        # constant velocity: camera k-1 -> k moves as camera k-2 -> k-1 did
+        guess = inv_T(self.X[-1]) @ self.X[-2] if len(self.X) >= 2 else np.eye(4)
+        if self.imu_on and self.imu_ready:
+            pim = self.imu.preintegrate(self.params, int(self.seq.t_ns[k - 1]), int(self.seq.t_ns[k]))
+            T_wb, _ = predict(pim, X_prev @ self.T_cam_body, self.v)
+            X_pred = T_wb @ inv_T(self.T_cam_body)
+            T_pred = inv_T(X_pred) @ X_prev
+            return T_pred, T_pred
+        return guess, None
+
+    def _imu_update(self, k: int) -> None:
+        cfg = self.cfg
+        t0, t1 = int(self.seq.t_ns[k - 1]), int(self.seq.t_ns[k])
+        pim = self.imu.preintegrate(self.params, t0, t1)
+        if not self.imu_ready:
+            self.pims.append(pim)  # interval i of the window is frames init_start + i -> + i + 1
+            if len(self.pims) >= cfg.init_frames:
+                Tb = [x @ self.T_cam_body for x in self.X[self.init_start :]]
+                g, vel = init_gravity_velocity(Tb, self.pims)
+                if abs(np.linalg.norm(g) - 9.81) < 0.1 * 9.81:
+                    A = gravity_alignment(g)
+                    self._align_world(A)
+                    self.v = A[:3, :3] @ vel[-1]
+                    self.imu_ready = True
+                elif k > 4 * cfg.init_frames:
+                    self.imu_on = False  # could not initialise: go on visual-only (run.json says so)
+                else:
+                    self.pims.pop(0)  # slide the initialisation window by one frame
+                    self.init_start += 1
+            return
+        T_wb0 = self.X[-2] @ self.T_cam_body
+        T_wb1 = self.X[-1] @ self.T_cam_body
+        T_pred, v_pred = predict(pim, T_wb0, self.v)
+        dt = (t1 - t0) * 1e-9
+        self.v = v_pred + (T_wb1[:3, 3] - T_pred[:3, 3]) / dt
+
+    def _static_tags(self, k: int) -> set[int]:
+        """Tags of frame k whose track was last tested static (their points may help the pose)."""
+        out = set()
+        for tag, track in self.assoc.get(k, {}).items():
+            tests = self.moving.get(track.id, [])
+            if tests and not any(tests[-3:]):
+                out.add(tag)
+        return out
+
+    def _objects(self, k: int, pri, labels: np.ndarray, depth: np.ndarray, prev: dict | None) -> None:
+        cfg = self.cfg
+        # moving test for the instances of k-1 (flow k-1 -> k, depth at both, poses at both)
+        if prev is not None and prev["labels"] is not None and prev["flow"] is not None and k > 0:
+            for tag, track in self.assoc.get(k - 1, {}).items():
+                m, _ = scene_flow_moving(
+                    prev["labels"] == tag,
+                    prev["depth"],
+                    depth,
+                    prev["flow"],
+                    self.K,
+                    self.X[-2],
+                    self.X[-1],
+                    cfg.moving_threshold_m,
+                    cfg.moving_share,
+                    baseline_m=self.seq.meta.baseline_m,
+                )
+                if m is not None:
+                    self.moving[track.id].append(bool(m))
+        masks = {int(d["id"]): labels == int(d["id"]) for d in pri.detections if (labels == int(d["id"])).any()}
+        cls = {int(d["id"]): int(d["class_id"]) for d in pri.detections}
+        assoc = self.tracker.associate(k, masks, prev["flow"] if prev is not None else None)
+        self.assoc = {k: assoc, k - 1: self.assoc.get(k - 1, {})}
+        t_s = (int(self.seq.t_ns[k]) - int(self.seq.t_ns[0])) * 1e-9
+        for tag, track in assoc.items():
+            track.votes[cls[tag]] += 1
+            c = centroid(masks[tag], depth, self.K, self.X[-1], track.class_id)
+            if c is None:
+                continue
+            track.history.append((k, t_s, c))
+            tests = self.moving.get(track.id, [])
+            moving = int(sum(tests[-3:]) * 2 > len(tests[-3:])) if tests else 0
+            v = track.velocity() if moving else np.zeros(3)
+            self.rows.append([k, int(self.seq.t_ns[k]), track.id, track.class_id, *c, *v, moving])
+
+    # ------------------------------------------------------------------ output
+    def write(self, out: str | Path, result: dict, extra: dict) -> None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        fmt.write_tum(out / "trajectory.tum", self.seq.t_ns, np.array(self.X))
+        rows = []
+        for r in self.rows:  # class by vote over the whole track
+            r = list(r)
+            r[3] = self.tracker.tracks[r[2]].class_id
+            rows.append([*r[:4], *(f"{x:.6f}" for x in r[4:10]), r[10]])
+        fmt.write_csv(out / "targets.csv", fmt.TARGET_COLUMNS, rows)
+        pts = np.concatenate(self.map_pts) if self.map_pts else np.zeros((0, 3))
+        write_ply(out / "map.ply", pts)
+        timing = {k: float(np.median(v)) for k, v in self.timing.items() if v}
+        meta = {
+            "config": asdict(self.cfg),
+            "mode": self.cfg.mode,
+            "frames": result["frames"],
+            "frames_lost": len(result["lost"]),
+            "lost": result["lost"],
+            "imu_initialised": self.imu_ready,
+            "timing": {"slam_fps": result["fps"], "seconds": result["seconds"], "per_stage_ms": timing},
+            **extra,
+        }
+        (out / "run.json").write_text(fmt.dumps_json(meta))
+
+
+def write_ply(path: Path, pts: np.ndarray) -> None:
+    head = (
+        f"ply\nformat ascii 1.0\ncomment bfm sparse static map (world frame, metres)\nelement vertex {len(pts)}\n"
+        "property float x\nproperty float y\nproperty float z\nend_header\n"
+    )
+    path.write_text(head + "".join(f"{x:.4f} {y:.4f} {z:.4f}\n" for x, y, z in pts))
+
+
+def open_priors(seq: fmt.Sequence, priors: str | None) -> PriorsSource | None:
+    if priors is None:
+        return None
+    if priors == "gt":
+        return GTPriors(seq)
+    if priors.startswith("socket:"):
+        from perception.protocol import SocketPriors
+
+        return SocketPriors(priors[len("socket:") :])
+    return FilePriors(seq, priors)
+
+
+def run_slam(
+    seq_dir: str | Path,
+    out: str | Path,
+    priors: str | None = "gt",
+    cfg: SlamConfig | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> dict:
+    cfg = (cfg or SlamConfig()).resolved()
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise ValueError(f"{out} already holds a run; pass --overwrite or choose another --out")
+    seq = fmt.Sequence(seq_dir)
+    if "cam1/rgb" not in seq.modalities:
+        raise ValueError(
+            f"{seq_dir} has no right images (modalities {list(seq.modalities)}): SLAM needs the stereo pair"
+        )
+    if cfg.mode == "full" and priors is None:
+        raise ValueError("full mode needs priors: --priors gt, a priors name, or socket:HOST:PORT")
+    src = open_priors(seq, priors if cfg.mode == "full" else None)
+    slam = DynamicSLAM(seq, src, cfg)
+    try:
+        r = slam.run(progress)
+    finally:
+        if src is not None:
+            src.close()
+    slam.write(out, r, {"sequence": str(seq_dir), "priors": priors if cfg.mode == "full" else None})
+    return json.loads((out / "run.json").read_text())
