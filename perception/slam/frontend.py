@@ -44,6 +44,8 @@ def backproject(K: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
 
 def sample_flow(flow: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear sample of a flow field at sub-pixel positions uv (N, 2)."""
+    if len(uv) == 0:
+        return np.zeros((0, 2))
     m = cv2.remap(
         flow,
         uv[:, 0].astype(np.float32).reshape(-1, 1),

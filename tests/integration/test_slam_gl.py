@@ -1,0 +1,70 @@
+"""SLAM end to end on generated sequences: ATE bounds, baselines, a lost-tracking case that recovers."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from eval.evaluate import evaluate
+from perception.slam.system import SlamConfig, run_slam
+from sim import config
+from sim import format as fmt
+from sim.cli import main
+
+pytestmark = pytest.mark.gl
+
+
+@pytest.fixture(scope="module")
+def long_seq(tmp_path_factory):
+    from sim.generate import generate
+
+    out = tmp_path_factory.mktemp("slam") / "default24"
+    generate(config.load("default", {"frames": 24}), out, progress=False)
+    return out
+
+
+def test_full_slam_with_gt_priors(seq_dir, tmp_path):
+    r = run_slam(seq_dir, tmp_path / "run", "gt", SlamConfig(), progress=False)
+    assert r["frames"] == 14 and r["frames_lost"] == 0
+    e = evaluate(seq_dir, tmp_path / "run")
+    assert e["agent"]["ate_rmse_m"] < 0.1  # measured ~0.01 m
+    assert e["targets"]["moving_accuracy"] > 0.8 and e["targets"]["idf1"] > 0.6
+    for f in ("trajectory.tum", "targets.csv", "map.ply", "run.json"):
+        assert (tmp_path / "run" / f).exists()
+    assert (tmp_path / "run" / "map.ply").read_text().startswith("ply\n")
+
+
+def test_static_baseline_runs_without_priors(seq_dir, tmp_path, capsys):
+    assert main(["slam", "--seq", str(seq_dir), "--out", str(tmp_path / "s"), "--mode", "static", "--quiet"]) == 0
+    e = evaluate(seq_dir, tmp_path / "s")
+    assert e["agent"]["ate_rmse_m"] < 1.0 and e["targets"]["rmse_m"] is None
+    assert main(["slam", "--seq", str(seq_dir), "--out", str(tmp_path / "s"), "--mode", "static"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+
+
+def test_lost_frames_are_reported_and_tracking_recovers(long_seq, tmp_path):
+    blind = tmp_path / "blind"
+    shutil.copytree(long_seq, blind)
+    for i in (14, 15, 16):  # three black frames after the IMU is initialised
+        for cam in (0, 1):
+            p = blind / f"cam{cam}/rgb/{i:06d}.png"
+            fmt.write_png(p, np.zeros_like(fmt.read_png(p)))
+    r = run_slam(blind, tmp_path / "run", "gt", SlamConfig(), progress=False)
+    # frame 14 is still tracked (points of frame 13 carried by the flow); frames 15-17 have no
+    # features to carry, the IMU carries the pose; from frame 18 on vision tracks again
+    assert set(r["lost"]) == {15, 16, 17}
+    e = evaluate(long_seq, tmp_path / "run")
+    assert e["agent"]["frames_lost"] == len(r["lost"])
+    assert e["agent"]["ate_rmse_m"] < 0.5
+    assert r["imu_initialised"]
+
+
+def test_slam_refuses_a_sequence_without_the_right_images(tmp_path, capsys):
+    from sim.generate import generate
+
+    generate(config.load("default", {"frames": 3, "camera": {"width": 160, "height": 120}}), tmp_path / "seg",
+             progress=False, modalities="seg")  # fmt: skip
+    assert main(["slam", "--seq", str(tmp_path / "seg"), "--out", str(tmp_path / "r")]) == 2
+    assert "right images" in capsys.readouterr().err

@@ -1,0 +1,162 @@
+"""SLAM parts against synthetic truth (GTSAM-style: make truth, add noise, estimate, compare)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perception.slam import frontend as fe
+from perception.slam.imu import ImuStream, gravity_alignment, init_gravity_velocity, predict, preint_params
+from perception.slam.objects import Tracker, scene_flow_moving
+from sim.geometry import inv_T, make_T, rot_angle_deg, so3_exp
+
+K = np.array([[380.0, 0, 319.5], [0, 380.0, 239.5], [0, 0, 1]])
+
+
+def _scene(rng, n=300):
+    P = np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-5, 3, n), rng.uniform(5, 60, n)])
+    T = make_T(so3_exp([0.02, -0.15, 0.01]), [0.4, -0.05, 1.2])  # camera k-1 -> k
+    X = P @ T[:3, :3].T + T[:3, 3]
+    uv = np.column_stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]])
+    return P, T, uv
+
+
+def test_pnp_lm_recovers_a_known_pose_under_noise_and_outliers():
+    rng = np.random.default_rng(0)
+    P, T, uv = _scene(rng)
+    uv_n = uv + rng.normal(0, 0.5, uv.shape)
+    bad = rng.choice(len(uv), 60, replace=False)  # 20 % outliers
+    uv_n[bad] += rng.uniform(20, 80, (60, 2)) * rng.choice([-1, 1], (60, 2))
+    T_est, inl = fe.pnp(K, P, uv_n)
+    assert T_est is not None
+    assert rot_angle_deg(T_est[:3, :3].T @ T[:3, :3]) < 0.1
+    assert np.linalg.norm(T_est[:3, 3] - T[:3, 3]) < 0.05
+    assert not inl[bad].any() and inl.sum() > 0.9 * (len(P) - 60)
+
+
+def test_lm_converges_from_a_perturbed_start_and_the_prior_pulls():
+    rng = np.random.default_rng(1)
+    P, T, uv = _scene(rng)
+    start = make_T(so3_exp([0.03, 0.02, -0.04]), [0.3, -0.2, 0.1]) @ T
+    T_est = fe.refine_lm(K, P, uv, start, iters=20)
+    assert rot_angle_deg(T_est[:3, :3].T @ T[:3, :3]) < 1e-4 and np.linalg.norm(T_est[:3, 3] - T[:3, 3]) < 1e-5
+    # a strong prior elsewhere moves the estimate towards it
+    other = make_T(np.eye(3), [0.5, 0, 0]) @ T
+    T_p = fe.refine_lm(K, P, uv, T, prior=(other, np.eye(6) * 1e9), iters=20)
+    assert np.linalg.norm(T_p[:3, 3] - other[:3, 3]) < np.linalg.norm(T[:3, 3] - other[:3, 3]) / 2
+
+
+def test_se3_exp_log_inverse():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        xi = np.concatenate([rng.normal(0, 2, 3), rng.normal(0, 0.8, 3)])
+        np.testing.assert_allclose(fe.se3_log(fe.se3_exp(xi)), xi, atol=1e-9)
+
+
+def test_flow_matches_follow_the_flow_and_snap_to_keypoints():
+    rng = np.random.default_rng(3)
+    uv0 = rng.uniform(20, 300, (50, 2))
+    desc = rng.integers(0, 256, (50, 32), dtype=np.uint8)
+    prev = fe.Features(uv0, desc, np.full(50, 10.0), np.zeros(50, int))
+    flow = np.zeros((480, 640, 2), np.float32)
+    flow[..., 0] = 3.0
+    flow[..., 1] = -2.0
+    cur = fe.Features(uv0 + [3.3, -1.8], desc.copy(), np.full(50, 10.0), np.zeros(50, int))
+    idx, uv, snapped = fe.flow_matches(prev, cur, flow)
+    assert snapped.all() and len(idx) == 50
+    np.testing.assert_allclose(uv, uv0 + [3.3, -1.8])
+
+
+def test_moving_rule_on_hand_made_scene_flow():
+    """A target moving 0.5 m per frame across the view is moving; the static world is not."""
+    H, W = 120, 160
+    Kc = np.array([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]])
+    depth = np.full((H, W), 20.0, np.float32)
+    mask = np.zeros((H, W), bool)
+    mask[40:80, 60:100] = True
+    T0 = np.eye(4)
+    T1 = make_T(np.eye(3), [0.0, 0.0, 1.0])  # the camera moves 1 m forward
+    depth1 = np.full((H, W), 19.0, np.float32)  # static world, 1 m closer
+    # static: flow of the camera motion only (points at 20 m, camera +1 m along z)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    x, y = (u - 79.5) / 100 * 20, (v - 59.5) / 100 * 20
+    flow_static = np.stack([100 * x / 19 + 79.5 - u, 100 * y / 19 + 59.5 - v], -1).astype(np.float32)
+    m, share = scene_flow_moving(mask, depth, depth1, flow_static, Kc, T0, T1, baseline_m=0.4)
+    assert m is False and share < 0.05
+    flow_moving = flow_static.copy()
+    flow_moving[mask, 0] += 100 * 0.5 / 19  # 0.5 m sideways at 19 m
+    m, share = scene_flow_moving(mask, depth, depth1, flow_moving, Kc, T0, T1, baseline_m=0.4)
+    assert m is True and share > 0.9
+    # depth noise along the ray alone does not make it move
+    noisy = depth1 + np.random.default_rng(0).normal(0, 0.8, depth1.shape).astype(np.float32)
+    m, _ = scene_flow_moving(mask, depth, noisy, flow_static, Kc, T0, T1, baseline_m=0.4)
+    assert m is False
+    # the threshold is configurable and its unit is metres per frame interval
+    m, _ = scene_flow_moving(mask, depth, depth1, flow_moving, Kc, T0, T1, threshold_m=0.6, baseline_m=0.4)
+    assert m is False
+
+
+def test_tracker_keeps_ids_through_motion():
+    tr = Tracker()
+    a = np.zeros((50, 50), bool)
+    a[10:20, 10:20] = True
+    b = np.zeros((50, 50), bool)
+    b[30:40, 30:45] = True
+    first = tr.associate(0, {1: a, 2: b}, None)
+    flow = np.zeros((50, 50, 2), np.float32)
+    flow[..., 0] = 3
+    a2, b2 = np.roll(a, 3, axis=1), np.roll(b, 3, axis=1)
+    second = tr.associate(1, {7: b2, 9: a2}, flow)  # tags change between frames, tracks do not
+    assert second[9].id == first[1].id and second[7].id == first[2].id
+    c = np.zeros((50, 50), bool)
+    c[0:5, 40:50] = True
+    third = tr.associate(2, {1: c}, flow)
+    assert third[1].id not in (first[1].id, first[2].id)
+
+
+def _scenario_imu(scenario, runner, t_end, hz=200.0):
+    t = np.arange(0, t_end + 1e-9, 1 / hz)
+    w = np.array([runner.actualAngularVelocity(x) for x in t])
+    a = np.array([runner.actualSpecificForce(x) for x in t])
+    d = {"t_ns": np.rint(t * 1e9).astype(np.int64)}
+    for j, c in enumerate("xyz"):
+        d[f"w{c}"] = w[:, j]
+        d[f"a{c}"] = a[:, j]
+    return ImuStream(d)
+
+
+def test_preintegration_predicts_gtsam_scenario():
+    import gtsam
+
+    sc = gtsam.ConstantTwistScenario(np.array([0.1, -0.2, 0.6]), np.array([3.0, 0.2, 0.1]))
+    params = preint_params({})
+    runner = gtsam.ScenarioRunner(sc, params, 0.005, gtsam.imuBias.ConstantBias())
+    imu = _scenario_imu(sc, runner, 2.0)
+    T0, v0 = sc.pose(0.5).matrix(), sc.velocity_n(0.5)
+    pim = imu.preintegrate(params, int(0.5e9), int(0.6e9))
+    assert pim.deltaTij() == pytest.approx(0.1)
+    T1, v1 = predict(pim, T0, v0)
+    T_true = sc.pose(0.6).matrix()
+    assert np.linalg.norm(T1[:3, 3] - T_true[:3, 3]) < 1e-4
+    assert rot_angle_deg(T1[:3, :3].T @ T_true[:3, :3]) < 1e-3
+    np.testing.assert_allclose(v1, sc.velocity_n(0.6), atol=2e-3)
+
+
+def test_visual_inertial_init_recovers_gravity_and_velocity():
+    import gtsam
+
+    sc = gtsam.ConstantTwistScenario(np.array([0.0, 0.05, 0.4]), np.array([4.0, 0.0, 0.3]))
+    params = preint_params({})
+    runner = gtsam.ScenarioRunner(sc, params, 0.005, gtsam.imuBias.ConstantBias())
+    imu = _scenario_imu(sc, runner, 2.0)
+    # "visual" poses in an unknown tilted frame (what the first camera sees)
+    A = make_T(so3_exp([0.3, -0.2, 1.0]), [1.0, 2.0, 3.0])
+    ts = np.arange(11) * 0.1
+    T_vis = [A @ sc.pose(t).matrix() for t in ts]
+    pims = [imu.preintegrate(params, int(t0 * 1e9), int(t1 * 1e9)) for t0, t1 in zip(ts[:-1], ts[1:], strict=True)]
+    g, vel = init_gravity_velocity(T_vis, pims)
+    np.testing.assert_allclose(g, A[:3, :3] @ [0, 0, -9.81], atol=0.02)
+    np.testing.assert_allclose(vel[3], A[:3, :3] @ sc.velocity_n(ts[3]), atol=0.02)
+    G = gravity_alignment(g)
+    np.testing.assert_allclose(G[:3, :3] @ g, [0, 0, -np.linalg.norm(g)], atol=1e-9)
+    assert inv_T(G).shape == (4, 4)
