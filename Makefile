@@ -26,14 +26,19 @@ $(VENV)/.installed: pyproject.toml
 	@touch $@
 
 demo: setup
-	$(VENV)/bin/bfm generate --scenario default --out runs/demo/default --overwrite
-	$(VENV)/bin/bfm preview runs/demo/default
+	$(VENV)/bin/bfm bench --scenarios default --out runs/demo/report
 
 test: setup
 	$(PY) -m pytest -q tests
 
 bench: setup
 	$(PY) -m sim.bench --out runs/bench --frames 60 --repeats 3
+	$(VENV)/bin/bfm bench --scenarios default convoy urban air-threat --out runs/bench/report
+	$(PY) -m eval.tune_priors $$(ls -d runs/cache/*/ | head -4) --json runs/bench/tune_priors.json
+	@if [ -f assets/models/seg-cpu-small.pt ] && [ -d runs/data/train-v1 ]; then \
+	  $(PY) -m eval.priors_bench --data runs/data/train-v1 --weights assets/models/seg-cpu-small.pt \
+	    --seqs $$(ls -d runs/cache/*/ | head -4) --out runs/bench; \
+	else echo "priors benchmark skipped: needs assets/models/seg-cpu-small.pt and runs/data/train-v1 (bfm dataset)"; fi
 
 lint: setup
 	$(VENV)/bin/ruff check sim perception eval tests

@@ -73,9 +73,12 @@ def tune(seqs: list[fmt.Sequence], step: int = 4) -> dict:
         stereo_rows[name] = {**score.result(), "ms": float(np.median(ms)), "settings": p.to_dict()}
     fl_ok = {k: v for k, v in flow_rows.items() if v["ms"] <= FLOW_BUDGET_MS} or flow_rows
     st_ok = {k: v for k, v in stereo_rows.items() if v["ms"] <= STEREO_BUDGET_MS} or stereo_rows
-    return {"flow": flow_rows, "stereo": stereo_rows,
-            "best_flow": min(fl_ok, key=lambda k: fl_ok[k]["epe_px"]),
-            "best_stereo": min(st_ok, key=lambda k: st_ok[k]["abs_rel"])}  # fmt: skip
+    return {
+        "flow": flow_rows,
+        "stereo": stereo_rows,
+        "best_flow": min(fl_ok, key=lambda k: fl_ok[k]["epe_px"]),
+        "best_stereo": min(st_ok, key=lambda k: st_ok[k]["abs_rel"]),
+    }
 
 
 def main(argv=None) -> int:

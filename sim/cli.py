@@ -192,6 +192,16 @@ def cmd_slam(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(a: argparse.Namespace) -> int:
+    from eval.bench import run_bench, summary_json
+
+    r = run_bench(a.scenarios, a.out, a.frames, a.seg_weights, a.cache, progress=not a.quiet)
+    for name, s in summary_json(r).items():
+        print(f"{name}: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in s.items()))
+    print(f"report: {a.out}/report.md ({r['seconds']:.0f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bfm", description="battlefield metaverse testbed")
     sub = p.add_subparsers(dest="verb", required=True)
@@ -269,6 +279,14 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument("--overwrite", action="store_true")
     sl.add_argument("--quiet", action="store_true")
     sl.set_defaults(fn=cmd_slam)
+    b = sub.add_parser("bench", help="the main job: sequences, priors, SLAM and baselines, scores, report")
+    b.add_argument("--scenarios", nargs="+", default=["default"])
+    b.add_argument("--out", default="runs/bench/report", help="report folder")
+    b.add_argument("--frames", type=int, help="frames per scenario (overrides the presets)")
+    b.add_argument("--seg-weights", help="segmentation weights (default: the shipped model, when present)")
+    b.add_argument("--cache", default="runs/cache", help="where generated sequences are kept and reused")
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(fn=cmd_bench)
     e = sub.add_parser("eval", help="score priors and / or a SLAM run against the sequence's ground truth")
     e.add_argument("--seq", required=True, help="sequence folder (the ground truth)")
     e.add_argument("--run", help="run folder of `bfm slam` (trajectory.tum, targets.csv, run.json)")
