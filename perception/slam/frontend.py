@@ -203,28 +203,24 @@ def _cost(K, P, uv, T, huber_px, prior) -> float:
     return c
 
 
-def se3_exp(xi: np.ndarray) -> np.ndarray:
-    """(rho, phi) -> 4x4, first-order coupling of translation (adequate for small steps)."""
-    rho, phi = xi[:3], xi[3:]
-    R = so3_exp(phi)
+def _left_jacobian(phi: np.ndarray) -> np.ndarray:
+    """V(phi) of SE(3): the translation part of Exp((rho, phi)) is V rho."""
     th = np.linalg.norm(phi)
     if th < 1e-9:
-        V = np.eye(3)
-    else:
-        A = _skew(phi / th)
-        V = np.eye(3) + (1 - np.cos(th)) / th * A + (th - np.sin(th)) / th * (A @ A)
-    return make_T(R, V @ rho)
+        return np.eye(3)
+    A = _skew(phi / th)
+    return np.eye(3) + (1 - np.cos(th)) / th * A + (th - np.sin(th)) / th * (A @ A)
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """(rho, phi) -> 4x4 rigid transform."""
+    return make_T(so3_exp(xi[3:]), _left_jacobian(xi[3:]) @ xi[:3])
 
 
 def se3_log(T: np.ndarray) -> np.ndarray:
+    """4x4 rigid transform -> (rho, phi)."""
     phi = so3_log(T[:3, :3])
-    th = np.linalg.norm(phi)
-    if th < 1e-9:
-        V = np.eye(3)
-    else:
-        A = _skew(phi / th)
-        V = np.eye(3) + (1 - np.cos(th)) / th * A + (th - np.sin(th)) / th * (A @ A)
-    return np.concatenate([np.linalg.solve(V, T[:3, 3]), phi])
+    return np.concatenate([np.linalg.solve(_left_jacobian(phi), T[:3, 3]), phi])
 
 
 def _skew(v):

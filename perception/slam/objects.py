@@ -9,8 +9,10 @@ interval, i.e. 1.5 m/s at 10 Hz; the paper's 0.15 with its unit made explicit). 
 noisy (sigma_z = z^2 sigma_d / (f b), about 2 m at 40 m here), so the component of the scene flow
 along the viewing ray must also exceed three times its noise; across the ray the flow is precise.
 
-Position: the median of the target's visible 3D points, pushed back along the viewing direction
-by half the class's typical depth (the visible surface is in front of the rigid-body centre).
+Position: the centre of the target's visible 3D points, pushed back along the viewing direction
+by half the class's typical depth (the visible surface is in front of the rigid-body centre),
+filtered per track by a constant-velocity Kalman filter (velocity zero while the target is static);
+the filter's velocity is the target's velocity.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ class Track:
     history: list = field(default_factory=list)  # (frame, t_s, position (3,))
     last_mask: np.ndarray | None = None
     last_frame: int = -1
-    moving_votes: list = field(default_factory=list)
+    filter: CVFilter | None = None
 
     @property
     def class_id(self) -> int:
@@ -107,7 +109,9 @@ def scene_flow_moving(
 
 
 def centroid(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, T_w_c: np.ndarray, class_id: int):
-    """World position of the target's centre from its visible points, or None."""
+    """World position of the target's centre from its visible points, or None: the centre of the
+    5-95 % box of the visible points, pushed back horizontally along the viewing direction by half
+    the class's typical depth (the camera sees the near side)."""
     ys, xs = np.nonzero(mask & (depth > 0))
     if len(xs) < 5:
         return None
@@ -117,10 +121,60 @@ def centroid(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, T_w_c: np.ndarr
     if keep.sum() < 5:
         return None
     P = np.column_stack([(xs[keep] - K[0, 2]) / K[0, 0] * z[keep], (ys[keep] - K[1, 2]) / K[1, 1] * z[keep], z[keep]])
-    c = np.median(P, axis=0)
-    ray = c / np.linalg.norm(c)
-    c = c + ray * HALF_DEPTH_M.get(class_id, 1.0)
-    return T_w_c[:3, :3] @ c + T_w_c[:3, 3]
+    W = P @ T_w_c[:3, :3].T + T_w_c[:3, 3]
+    box = 0.5 * (np.percentile(W, 5, axis=0) + np.percentile(W, 95, axis=0))
+    ray = box - T_w_c[:3, 3]
+    ray[2] = 0.0
+    n = np.linalg.norm(ray)
+    return box + (ray / n if n > 1e-6 else ray) * HALF_DEPTH_M.get(class_id, 1.0)
+
+
+def position_sigma_m(distance_m: float, fx: float, baseline_m: float, disparity_sigma_px: float = 0.25) -> float:
+    """Noise of one centroid measurement: the model's error (~1 m) plus a share of the stereo depth
+    noise z^2 sigma_d / (f b) (the median over many pixels averages much of it)."""
+    return 1.0 + 0.5 * distance_m**2 * disparity_sigma_px / (fx * max(baseline_m, 1e-6))
+
+
+class CVFilter:
+    """Constant-velocity Kalman filter of a target's centre (world, m and m/s)."""
+
+    def __init__(self, p0: np.ndarray, sigma0: float, accel_sigma: float = 2.0):
+        self.x = np.concatenate([p0, np.zeros(3)])
+        self.P = np.diag([sigma0**2] * 3 + [25.0] * 3)
+        self.q = accel_sigma**2
+        self.t = None
+
+    def update(self, t: float, z: np.ndarray, sigma: float, moving: bool | None) -> None:
+        """moving: the moving test's verdict (None = not tested yet: the velocity stays free)."""
+        if self.t is not None:
+            dt = max(t - self.t, 1e-6)
+            F = np.eye(6)
+            F[:3, 3:] = np.eye(3) * dt
+            G = np.vstack([np.eye(3) * 0.5 * dt * dt, np.eye(3) * dt])
+            self.x = F @ self.x
+            self.P = F @ self.P @ F.T + G @ G.T * self.q
+        self.t = t
+        if moving and not getattr(self, "_was_moving", True):  # it started to move: free the velocity
+            self.P[3:, 3:] = np.eye(3) * 25.0
+        self._was_moving = moving is not False
+        if moving is False:  # a static target: its velocity is zero, not merely small
+            self.x[3:] = 0.0
+            self.P[3:, :] = 0.0
+            self.P[:, 3:] = 0.0
+            self.P[3:, 3:] = np.eye(3) * 1e-6
+        H = np.hstack([np.eye(3), np.zeros((3, 3))])
+        S = H @ self.P @ H.T + np.eye(3) * sigma**2
+        Kg = self.P @ H.T @ np.linalg.inv(S)
+        self.x = self.x + Kg @ (z - H @ self.x)
+        self.P = (np.eye(6) - Kg @ H) @ self.P
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.x[:3].copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.x[3:].copy()
 
 
 def warp_mask(mask: np.ndarray, flow: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ import numpy as np
 from perception.priors import FilePriors, GTPriors, PriorsSource
 from perception.slam import frontend as fe
 from perception.slam.imu import ImuStream, gravity_alignment, init_gravity_velocity, predict, preint_params
-from perception.slam.objects import Tracker, centroid, scene_flow_moving
+from perception.slam.objects import CVFilter, Tracker, centroid, position_sigma_m, scene_flow_moving
 from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
 from sim.geometry import inv_T
@@ -102,6 +102,10 @@ class DynamicSLAM:
         self.X = [A @ x for x in self.X]
         for t in self.tracker.tracks.values():
             t.history = [(f, ts, A[:3, :3] @ p) for f, ts, p in t.history]
+            if t.filter is not None:
+                R6 = np.kron(np.eye(2), A[:3, :3])
+                t.filter.x = R6 @ t.filter.x
+                t.filter.P = R6 @ t.filter.P @ R6.T
         for r in self.rows:
             r[4:7] = list(A[:3, :3] @ np.array(r[4:7]))
             r[7:10] = list(A[:3, :3] @ np.array(r[7:10]))
@@ -263,8 +267,14 @@ class DynamicSLAM:
             track.history.append((k, t_s, c))
             tests = self.moving.get(track.id, [])
             moving = int(sum(tests[-3:]) * 2 > len(tests[-3:])) if tests else 0
-            v = track.velocity() if moving else np.zeros(3)
-            self.rows.append([k, int(self.seq.t_ns[k]), track.id, track.class_id, *c, *v, moving])
+            sigma = position_sigma_m(
+                float(np.linalg.norm(c - self.X[-1][:3, 3])), self.K[0, 0], self.seq.meta.baseline_m
+            )
+            if track.filter is None:
+                track.filter = CVFilter(c, sigma)
+            track.filter.update(t_s, c, sigma, bool(moving) if tests else None)
+            p, v = track.filter.position, track.filter.velocity
+            self.rows.append([k, int(self.seq.t_ns[k]), track.id, track.class_id, *p, *v, moving])
 
     # ------------------------------------------------------------------ output
     def write(self, out: str | Path, result: dict, extra: dict) -> None:
