@@ -91,6 +91,10 @@ def run_bench(
             pr = compute_priors(seq_dir, "learned", weights, overwrite=True, progress=progress)
             entry["priors"] = evaluate(seq_dir, priors="learned")
             entry["priors"]["timing_ms_per_frame"] = pr["timing_ms_per_frame"]
+            ious = entry["priors"]["segmentation"].pop("ious")
+            report.iou_curve_png(
+                ious, out / f"iou_curve_{seq_dir.name}.png", f"mask IoU, {len(ious)} matched instances"
+            )
         runs_for_plot = {}
         for v in chosen:
             priors, kw = VARIANTS[v]
@@ -225,8 +229,10 @@ def markdown(res: dict) -> str:
             f"![target](target_{stem}.png)",
             f"![map](map_{stem}.png)",
             f"![overlay](overlay_{stem}.png)",
-            "",
         ]
+        if e.get("priors"):
+            L.append(f"![IoU curve](iou_curve_{stem}.png)")
+        L.append("")
     L.append(f"Total time {res['seconds']:.0f} s.")
     return "\n".join(L) + "\n"
 

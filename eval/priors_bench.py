@@ -21,32 +21,11 @@ import numpy as np
 
 from eval.evaluate import score_segmenter
 from eval.metrics.dense import DepthScore, FlowScore
+from eval.report import iou_curve_png
 from sim import format as fmt
 
 PAPER = {"class_accuracy": 0.918, "miou": 0.808, "map": 0.606}
 TARGET = {"class_accuracy": 0.95, "miou": 0.85, "map": 0.70}
-
-
-def iou_curve_png(ious: list[float], path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 3.5), dpi=100)
-    if ious:
-        ax.plot(np.arange(1, len(ious) + 1), ious, ".", ms=3, label="matched test instances")
-        ax.axhline(float(np.mean(ious)), color="C1", label=f"mean {np.mean(ious):.3f}")
-    ax.axhline(PAPER["miou"], color="C2", ls="--", label=f"paper mean {PAPER['miou']}")
-    ax.set_ylim(0, 1)
-    ax.set_xlabel("test instance (in test order)")
-    ax.set_ylabel("mask IoU")
-    ax.set_title(title)
-    ax.legend(fontsize=8, loc="lower right")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
 
 
 def run(data: Path | None, weights: Path | None, seqs: list[Path], out: Path, max_frames: int = 400) -> dict:

@@ -8,6 +8,7 @@
                        with type labels (Fig. 14d)
 - overlay_<s>.png      segmentation overlay of a frame (Fig. 6 / 8) and its flow in the colour
                        wheel (Fig. 9)
+- iou_curve_<s>.png    mask IoU of every matched instance (Fig. 7), with learned priors
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import numpy as np
 
 from sim import format as fmt
 
+PAPER_MIOU = 0.808
+
 
 def _plt():
     import matplotlib
@@ -26,6 +29,25 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def iou_curve_png(ious: list[float], path: Path, title: str) -> None:
+    plt = _plt()
+
+    fig, ax = plt.subplots(figsize=(7, 3.5), dpi=100)
+    if ious:
+        ax.plot(np.arange(1, len(ious) + 1), ious, ".", ms=3, label="matched test instances")
+        ax.axhline(float(np.mean(ious)), color="C1", label=f"mean {np.mean(ious):.3f}")
+    ax.axhline(PAPER_MIOU, color="C2", ls="--", label=f"paper mean {PAPER_MIOU}")
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("test instance (in test order)")
+    ax.set_ylabel("mask IoU")
+    ax.set_title(title)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def aligned(run: fmt.Run, T_gt_est: np.ndarray) -> np.ndarray:
