@@ -12,7 +12,6 @@ paper's figures side by side), report.json and the plots of eval.report.
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import time
 from pathlib import Path
 
@@ -64,6 +63,9 @@ def sequence_for(name: str, frames: int | None, cache: Path, progress: bool) -> 
         return path, False
 
 
+DEFAULT_VOCABULARY = Path(__file__).resolve().parents[2] / "shared" / "orb_vocabulary" / "synthvoc_k10L6.txt.gz"
+
+
 def run_bench(
     scenarios: list[str],
     out: str | Path,
@@ -72,13 +74,17 @@ def run_bench(
     cache: str | Path = "runs/cache",
     progress: bool = True,
     variants: list[str] | None = None,
+    vocabulary: str | Path | None = None,
+    orbslam3: bool = True,
 ) -> dict:
+    """The benchmark; ``vocabulary`` defaults to ../shared/orb_vocabulary (for the ORB-SLAM3 row)."""
     from eval import report
     from perception.priors import DEFAULT_SEG_WEIGHTS, compute_priors
     from perception.slam.system import SlamConfig, run_slam
 
     out, cache = Path(out), Path(cache)
     out.mkdir(parents=True, exist_ok=True)
+    vocabulary = vocabulary or DEFAULT_VOCABULARY
     weights = Path(seg_weights) if seg_weights else (DEFAULT_SEG_WEIGHTS if DEFAULT_SEG_WEIGHTS.exists() else None)
     chosen = variants or list(VARIANTS)
     res: dict = {"scenarios": {}, "paper": PAPER, "seg_weights": str(weights) if weights else None}
@@ -113,8 +119,8 @@ def run_bench(
             }
             if v in ("full (GT priors)", "full (learned priors)", "static baseline"):
                 runs_for_plot[v] = (fmt.Run(rd), np.array(e["T_gt_est"]))
-        if importlib.util.find_spec("pyorbslam3") is None:
-            entry["runs"]["ORB-SLAM3 stereo"] = {"skipped": "pyorbslam3 is not installed (pip install pyorbslam3)"}
+        if orbslam3:
+            entry["runs"]["ORB-SLAM3 stereo"] = _orbslam3(seq_dir, out / "runs" / seq_dir.name / "orbslam3", vocabulary)
         stem = seq_dir.name
         if runs_for_plot:
             report.trajectory_plot(seq, runs_for_plot, out / f"trajectory_{stem}.png")
@@ -135,6 +141,27 @@ def run_bench(
     (out / "report.json").write_text(fmt.dumps_json(res))
     (out / "report.md").write_text(markdown(res))
     return res
+
+
+def _orbslam3(seq_dir: Path, rd: Path, vocabulary: Path | None) -> dict:
+    from eval.baselines import orbslam3
+
+    if not orbslam3.available():
+        return {"skipped": orbslam3.INSTALL_HINT}
+    if vocabulary is None or not Path(vocabulary).exists():
+        return {"skipped": f"no ORB vocabulary ({vocabulary}); pass --vocabulary"}
+    try:
+        orbslam3.run(seq_dir, rd, vocabulary)
+    except (RuntimeError, OSError) as e:
+        return {"skipped": f"ORB-SLAM3 failed: {e}"}
+    e = evaluate(seq_dir, rd)
+    return {
+        "run": str(rd),
+        "agent": _clean(e["agent"]),
+        "targets": _clean(e["targets"]),
+        "timing": e["timing"],
+        "T_gt_est": e["T_gt_est"],
+    }
 
 
 def _clean(d: dict) -> dict:

@@ -193,12 +193,31 @@ def cmd_slam(a: argparse.Namespace) -> int:
 
 
 def cmd_bench(a: argparse.Namespace) -> int:
-    from eval.bench import run_bench, summary_json
+    from eval.bench import DEFAULT_VOCABULARY, run_bench, summary_json
 
-    r = run_bench(a.scenarios, a.out, a.frames, a.seg_weights, a.cache, progress=not a.quiet)
+    r = run_bench(
+        a.scenarios,
+        a.out,
+        a.frames,
+        a.seg_weights,
+        a.cache,
+        progress=not a.quiet,
+        vocabulary=a.vocabulary or DEFAULT_VOCABULARY,
+    )
     for name, s in summary_json(r).items():
         print(f"{name}: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in s.items()))
     print(f"report: {a.out}/report.md ({r['seconds']:.0f} s)")
+    return 0
+
+
+def cmd_baseline(a: argparse.Namespace) -> int:
+    from eval.baselines import orbslam3
+
+    r = orbslam3.run(a.seq, a.out, a.vocabulary)
+    print(
+        f"wrote {a.out}: {r['frames']} frames, {r['frames_lost']} without a valid pose, "
+        f"{r['timing']['slam_fps']:.1f} frames/s"
+    )
     return 0
 
 
@@ -285,8 +304,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--frames", type=int, help="frames per scenario (overrides the presets)")
     b.add_argument("--seg-weights", help="segmentation weights (default: the shipped model, when present)")
     b.add_argument("--cache", default="runs/cache", help="where generated sequences are kept and reused")
+    b.add_argument("--vocabulary", help="ORB vocabulary for the ORB-SLAM3 row (default: ../shared/orb_vocabulary)")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(fn=cmd_bench)
+    bl = sub.add_parser("baseline", help="external baselines (ORB-SLAM3 stereo through pyorbslam3)")
+    bl.add_argument("name", choices=["orbslam3"])
+    bl.add_argument("--seq", required=True)
+    bl.add_argument("--out", required=True)
+    bl.add_argument("--vocabulary", required=True, help="ORB vocabulary (.txt or .txt.gz)")
+    bl.set_defaults(fn=cmd_baseline)
     e = sub.add_parser("eval", help="score priors and / or a SLAM run against the sequence's ground truth")
     e.add_argument("--seq", required=True, help="sequence folder (the ground truth)")
     e.add_argument("--run", help="run folder of `bfm slam` (trajectory.tum, targets.csv, run.json)")
