@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+import sim  # noqa: F401 - registers bfm/Recon-v0
 from sim import config
 from sim.generate import generate
 from sim.world import build_world
@@ -51,6 +52,20 @@ def mujoco_only_rate(cfg, seed: int) -> float:
     return len(states) / dt
 
 
+def env_steps_per_s(scenario: str, steps: int = 30, seed: int = 0) -> float:
+    """Steps per second of bfm/Recon-v0 (rendering the stereo pair and the label pass per step)."""
+    import gymnasium
+
+    env = gymnasium.make("bfm/Recon-v0", scenario=scenario)
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        env.step(np.array([0.4, 0.05] + [0.0] * (env.action_space.shape[0] - 2), np.float32))
+    dt = time.perf_counter() - t0
+    env.close()
+    return steps / dt
+
+
 def run(scenario: str, frames: int, repeats: int, out: Path | None, antialias: bool | None = None) -> dict:
     over = {"frames": frames}
     if antialias is not None:
@@ -76,6 +91,7 @@ def run(scenario: str, frames: int, repeats: int, out: Path | None, antialias: b
         "ratio_median": float(np.median(np.array(gen) / np.array(mj))),
         "labelled_fps_all": gen,
         "mujoco_stereo_fps_all": mj,
+        "env_steps_per_s": env_steps_per_s(scenario),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
     }
@@ -104,6 +120,7 @@ def main(argv=None) -> int:
     )
     print(f"  MuJoCo alone, stereo RGB pairs/s:          {r['mujoco_stereo_fps_median']:.2f}")
     print(f"  ratio labelled / MuJoCo:                   {r['ratio_median']:.2f}")
+    print(f"  Gymnasium env steps/s (bfm/Recon-v0):      {r['env_steps_per_s']:.2f}")
     print(f"  peak memory:                               {r['peak_rss_mb']:.0f} MB")
     return 0
 
