@@ -229,15 +229,13 @@ def _target_motion(
 ) -> Motion:
     unit = build_unit(tc.unit)
     t = dense_grid(-2.0, t_end + 2.0, SAMPLE_DT)
-    if k == 0 or tc.behaviour not in ("drive", "fly"):
+    if k == 0:  # the group's anchor: where its first unit is in front of the agent
         t_app = tc.appear_s if tc.appear_s >= 0 else rng.uniform(0.25, 0.75) * t_end
         axy, ayaw = agent.planar(t_app)
         look = ayaw[0] + rig_yaw
         d = rng.uniform(*tc.distance_m)
         bearing = rng.uniform(-0.45, 0.45) * hfov
         anchor = axy[0] + d * np.array([np.cos(look + bearing), np.sin(look + bearing)])
-        if k > 0:  # parked / hovering groups scatter around the first one
-            anchor = group["anchor"] + rng.uniform(-14, 14, 2)
         cross = look + np.pi / 2 * rng.choice([-1, 1]) + rng.uniform(-0.4, 0.4)
         direction = cross if tc.crossing else look + rng.uniform(-0.3, 0.3) + (np.pi if rng.random() < 0.5 else 0)
         group.update(anchor=anchor, direction=direction, t_app=t_app, phase=rng.uniform(0, 2 * np.pi))
@@ -280,7 +278,7 @@ def _target_motion(
                 pitch_bias=np.radians(4.0) if tc.unit == "hel" else 0.0,
             )
     else:
-        xy = group["anchor"] if k == 0 else group["anchor"] + rng.uniform(-14, 14, 2)
+        xy = group["anchor"] if k == 0 else group["anchor"] + rng.uniform(-14, 14, 2)  # scattered round the first
         yaw = rng.uniform(-np.pi, np.pi)
         if ground_mode or tc.behaviour == "parked":
             mot = parked(terrain, xy, yaw, unit.ride_height)
