@@ -182,7 +182,7 @@ def cmd_train_flow(a: argparse.Namespace) -> int:
 def cmd_slam(a: argparse.Namespace) -> int:
     from perception.slam.system import SlamConfig, run_slam
 
-    cfg = SlamConfig(mode=a.mode, imu=a.imu, use_flow=not a.no_flow, use_masks=not a.no_masks)
+    cfg = SlamConfig(mode=a.mode, imu=a.imu, use_flow=not a.no_flow, use_masks=not a.no_masks, backend=a.backend)
     r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite)
     ms = r["timing"]["per_stage_ms"]
     print(
@@ -293,6 +293,12 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument("--priors", default="gt", help="gt (GT masks + flow), a priors name, or socket:HOST:PORT")
     sl.add_argument("--mode", choices=["full", "static"], default="full")
     sl.add_argument("--imu", choices=["loose", "off"], default="loose", help="IMU coupling (tight: not built yet)")
+    sl.add_argument(
+        "--backend",
+        choices=["none", "window"],
+        default="none",
+        help="GTSAM sliding window over 15 frames (opt-in, see perception/slam/backend.py)",
+    )
     sl.add_argument("--no-flow", action="store_true", help="ablation: descriptor matching instead of flow")
     sl.add_argument("--no-masks", action="store_true", help="ablation: no instance masks (no targets)")
     sl.add_argument("--overwrite", action="store_true")

@@ -24,6 +24,7 @@ class Features:
     desc: np.ndarray
     depth: np.ndarray
     tag: np.ndarray
+    track: np.ndarray | None = None  # landmark id of each keypoint (the back end's point tracks)
 
 
 def extract(left_rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray | None, orb) -> Features:
@@ -59,13 +60,15 @@ def sample_flow(flow: np.ndarray, uv: np.ndarray) -> np.ndarray:
 def flow_matches(prev: Features, cur: Features, flow: np.ndarray, radius: float = 2.5, max_hamming: int = 64):
     """Associate keypoints of k-1 with frame k by the dense flow (eq. 4): each predicted position
     C_{k-1} + Phi snaps to the best-matching ORB keypoint of frame k within ``radius`` px if its
-    descriptor agrees, else keeps the flow position. Returns (idx_prev, uv_k, snapped)."""
+    descriptor agrees, else keeps the flow position. Returns (idx_prev, uv_k, idx_cur), idx_cur
+    the keypoint of frame k each one snapped to (-1: it kept the flow position)."""
     pred = prev.uv + sample_flow(flow, prev.uv)
     H, W = flow.shape[:2]
     inside = (pred[:, 0] >= 0) & (pred[:, 0] <= W - 1) & (pred[:, 1] >= 0) & (pred[:, 1] <= H - 1)
     idx = np.flatnonzero(inside)
     uv = pred[idx].copy()
     snapped = np.zeros(len(idx), bool)
+    cur_idx = np.full(len(idx), -1)
     if len(cur.uv) and len(idx):
         from scipy.spatial import cKDTree
 
@@ -80,21 +83,23 @@ def flow_matches(prev: Features, cur: Features, flow: np.ndarray, radius: float 
             if ham[b] <= max_hamming:
                 uv[n] = cur.uv[c[b]]
                 snapped[n] = True
-    return idx, uv, snapped
+                cur_idx[n] = c[b]
+    return idx, uv, cur_idx
 
 
 def descriptor_matches(prev: Features, cur: Features, ratio: float = 0.8):
     """Brute-force Hamming matching with Lowe's ratio test (the no-flow path)."""
     if len(prev.uv) < 2 or len(cur.uv) < 2:
-        return np.zeros(0, int), np.zeros((0, 2))
+        return np.zeros(0, int), np.zeros((0, 2)), np.zeros(0, int)
     bf = cv2.BFMatcher(cv2.NORM_HAMMING)
     pairs = bf.knnMatch(prev.desc, cur.desc, k=2)
-    idx, uv = [], []
+    idx, uv, ci = [], [], []
     for p in pairs:
         if len(p) == 2 and p[0].distance < ratio * p[1].distance:
             idx.append(p[0].queryIdx)
             uv.append(cur.uv[p[0].trainIdx])
-    return np.array(idx, int), np.array(uv, float).reshape(-1, 2)
+            ci.append(p[0].trainIdx)
+    return np.array(idx, int), np.array(uv, float).reshape(-1, 2), np.array(ci, int)
 
 
 def pnp(

@@ -32,6 +32,7 @@ import numpy as np
 
 from perception.priors import FilePriors, GTPriors, PriorsSource
 from perception.slam import frontend as fe
+from perception.slam.backend import WindowFrame, WindowSmoother
 from perception.slam.imu import ImuStream, gravity_alignment, init_gravity_velocity, predict, preint_params
 from perception.slam.objects import CVFilter, Tracker, centroid, position_sigma_m, scene_flow_moving
 from perception.stereo.sgm import SGMStereo
@@ -55,11 +56,17 @@ class SlamConfig:
     imu_prior_sigma_m: float = 0.05
     imu_prior_sigma_deg: float = 0.3
     map_every: int = 5
+    # GTSAM sliding window: measured it helps far-range views (air-threat ATE 1.04 -> 0.36 m) but
+    # not yet near ones (default 0.023 -> 0.041 m), so it is opt-in until it carries marginals and IMU
+    backend: str = "none"  # none | window
+    window: int = 15
     seed: int = 0
 
     def resolved(self) -> SlamConfig:
         if self.mode not in ("full", "static"):
             raise ValueError(f"mode must be full or static, got {self.mode!r}")
+        if self.backend not in ("window", "none"):
+            raise ValueError(f"backend must be window or none, got {self.backend!r}")
         if self.imu not in ("loose", "off"):
             raise ValueError(f"imu must be loose or off (the tight mode is not built yet), got {self.imu!r}")
         if self.mode == "static":
@@ -89,6 +96,8 @@ class DynamicSLAM:
         self.pims: list = []
         self.init_start = 0
         self.assoc: dict[int, dict] = {}  # frame -> {tag: Track} of the last two frames
+        self.next_landmark = 0
+        self.window = WindowSmoother(self.K, seq.meta.baseline_m, cfg.window) if cfg.backend == "window" else None
         self.moving: dict[int, list[bool]] = defaultdict(list)  # track id -> recent moving tests
 
     # ------------------------------------------------------------------ helpers
@@ -100,6 +109,9 @@ class DynamicSLAM:
 
     def _align_world(self, A: np.ndarray) -> None:
         self.X = [A @ x for x in self.X]
+        if self.window is not None:
+            for f in self.window.frames:
+                f.X = A @ f.X
         for t in self.tracker.tracks.values():
             t.history = [(f, ts, A[:3, :3] @ p) for f, ts, p in t.history]
             if t.filter is not None:
@@ -133,6 +145,8 @@ class DynamicSLAM:
             labels = pri.instance if (pri is not None and cfg.use_masks) else None
             t = self._tic()
             feats = fe.extract(left, depth, labels, self.orb)
+            feats.track = np.arange(self.next_landmark, self.next_landmark + len(feats.uv))  # new until matched
+            self.next_landmark += len(feats.uv)
             self._toc("features", t)
             t = self._tic()
             if k == 0:
@@ -141,6 +155,10 @@ class DynamicSLAM:
                 X = self._track(k, prev, feats)
             self.X.append(X)
             self._toc("pose", t)
+            if self.window is not None:
+                t = self._tic()
+                self._smooth(k, feats)
+                self._toc("backend", t)
             if self.imu_on and k > 0:
                 self._imu_update(k)
             t = self._tic()
@@ -168,11 +186,11 @@ class DynamicSLAM:
         p = prev["feats"]
         static_tags = {0} | self._static_tags(k - 1)
         sel = (p.depth > 0.5) & (p.depth < cfg.max_depth_m) & np.isin(p.tag, list(static_tags))
-        sub = fe.Features(p.uv[sel], p.desc[sel], p.depth[sel], p.tag[sel])
+        sub = fe.Features(p.uv[sel], p.desc[sel], p.depth[sel], p.tag[sel], p.track[sel])
         if cfg.use_flow and prev["flow"] is not None:
-            idx, uv, _ = fe.flow_matches(sub, feats, prev["flow"])
+            idx, uv, cur_idx = fe.flow_matches(sub, feats, prev["flow"])
         else:
-            idx, uv = fe.descriptor_matches(sub, feats)
+            idx, uv, cur_idx = fe.descriptor_matches(sub, feats)
         P = fe.backproject(self.K, sub.uv[idx], sub.depth[idx]) if len(idx) else np.zeros((0, 3))
         guess, imu_pred = self._predict(k)
         T, inl = fe.pnp(self.K, P, uv, guess, cfg.reproj_px, seed=cfg.seed + k)
@@ -183,9 +201,25 @@ class DynamicSLAM:
             info = np.diag([1 / cfg.imu_prior_sigma_m**2] * 3 + [1 / np.radians(cfg.imu_prior_sigma_deg) ** 2] * 3)
             T = fe.refine_lm(self.K, P[inl], uv[inl], T, prior=(imu_pred, info))
         X = X_prev @ inv_T(T)
+        ok = inl & (cur_idx >= 0)  # inlier matches continue their landmark's track
+        feats.track[cur_idx[ok]] = sub.track[idx[ok]]
         if k % cfg.map_every == 0:
             self.map_pts.append(P[inl] @ X_prev[:3, :3].T + X_prev[:3, 3])
         return X
+
+    def _smooth(self, k: int, feats: fe.Features) -> None:
+        """Add frame k to the sliding window, optimise, take the refined poses."""
+        cfg = self.cfg
+        # background only: the moving test of this frame's targets has not run yet
+        sel = (feats.depth > 0.5) & (feats.depth < cfg.max_depth_m) & (feats.tag == 0)
+        obs = [
+            (int(i), float(u), float(v), float(z))
+            for i, (u, v), z in zip(feats.track[sel], feats.uv[sel], feats.depth[sel], strict=True)
+        ]
+        lost = k in self.lost
+        self.window.add(WindowFrame(k, self.X[k].copy(), obs, (0.5, 0.05) if lost else (0.05, 0.01)))
+        for kk, Xr in self.window.optimize().items():
+            self.X[kk] = Xr
 
     def _predict(self, k: int):
         """(guess of T_ck_ck-1, the IMU's prediction of it or None)."""

@@ -68,3 +68,9 @@ def test_slam_refuses_a_sequence_without_the_right_images(tmp_path, capsys):
              progress=False, modalities="seg")  # fmt: skip
     assert main(["slam", "--seq", str(tmp_path / "seg"), "--out", str(tmp_path / "r")]) == 2
     assert "right images" in capsys.readouterr().err
+
+
+def test_sliding_window_backend_runs_and_stays_accurate(seq_dir, tmp_path):
+    r = run_slam(seq_dir, tmp_path / "w", "gt", SlamConfig(backend="window"), progress=False)
+    assert r["frames_lost"] == 0 and "backend" in r["timing"]["per_stage_ms"]
+    assert evaluate(seq_dir, tmp_path / "w")["agent"]["ate_rmse_m"] < 0.15

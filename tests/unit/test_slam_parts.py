@@ -62,8 +62,8 @@ def test_flow_matches_follow_the_flow_and_snap_to_keypoints():
     flow[..., 0] = 3.0
     flow[..., 1] = -2.0
     cur = fe.Features(uv0 + [3.3, -1.8], desc.copy(), np.full(50, 10.0), np.zeros(50, int))
-    idx, uv, snapped = fe.flow_matches(prev, cur, flow)
-    assert snapped.all() and len(idx) == 50
+    idx, uv, cur_idx = fe.flow_matches(prev, cur, flow)
+    assert (cur_idx == np.arange(50)).all() and len(idx) == 50
     np.testing.assert_allclose(uv, uv0 + [3.3, -1.8])
 
 
