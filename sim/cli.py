@@ -98,7 +98,14 @@ def cmd_train_seg(a: argparse.Namespace) -> int:
     from sim.dataset import sequences_of
 
     cfg = TrainConfig(
-        preset=a.preset, data=str(a.data), steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads
+        preset=a.preset,
+        data=str(a.data),
+        steps=a.steps,
+        batch=a.batch,
+        lr=a.lr,
+        seed=a.seed,
+        threads=a.threads,
+        init=a.init or "",
     )
     val = sequences_of(a.data, "val")
 
@@ -264,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default)")
     t.add_argument("--val-frames", type=int, default=40, help="validation frames per epoch (0 = none)")
     t.add_argument("--resume", action="store_true", help="continue the run in --out")
+    t.add_argument("--init", help="start from these weights (e.g. the shipped assets/models/seg-cpu-small.pt)")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(fn=cmd_train_seg)
     pr = sub.add_parser("priors", help="instance segmentation, optical flow and stereo depth of a sequence")

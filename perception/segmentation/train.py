@@ -44,6 +44,7 @@ class TrainConfig:
     checkpoint_every: int = 100
     log_every: int = 10
     threads: int = 0  # 0 = torch's default
+    init: str = ""  # weights file (model.pt / assets/models/*.pt) to start from instead of random
     augment: dict = field(default_factory=lambda: asdict(Augment()))
 
 
@@ -120,6 +121,11 @@ def train(
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = 0
+    if cfg.init and not (resume and ckpt_path.exists()):
+        blob = torch.load(cfg.init, map_location="cpu", weights_only=False)
+        if get_preset(blob["preset"]).name != cfg.preset:
+            raise ValueError(f"{cfg.init} holds preset {blob['preset']['name']}, not {cfg.preset}")
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in blob["state_dict"].items()})
     if resume and ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
         model.load_state_dict(ck["model"])
