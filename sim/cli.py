@@ -190,7 +190,7 @@ def cmd_slam(a: argparse.Namespace) -> int:
     from perception.slam.system import SlamConfig, run_slam
 
     cfg = SlamConfig(mode=a.mode, imu=a.imu, use_flow=not a.no_flow, use_masks=not a.no_masks, backend=a.backend)
-    r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite)
+    r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite, feed=a.feed)
     ms = r["timing"]["per_stage_ms"]
     print(
         f"wrote {a.out}: {r['frames']} frames, {r['frames_lost']} lost, {r['timing']['slam_fps']:.1f} frames/s "
@@ -309,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sl.add_argument("--no-flow", action="store_true", help="ablation: descriptor matching instead of flow")
     sl.add_argument("--no-masks", action="store_true", help="ablation: no instance masks (no targets)")
+    sl.add_argument("--feed", metavar="HOST:PORT", help="publish a JSON line per frame to local subscribers")
     sl.add_argument("--overwrite", action="store_true")
     sl.add_argument("--quiet", action="store_true")
     sl.set_defaults(fn=cmd_slam)

@@ -75,8 +75,9 @@ class SlamConfig:
 
 
 class DynamicSLAM:
-    def __init__(self, seq: fmt.Sequence, priors: PriorsSource | None, cfg: SlamConfig):
+    def __init__(self, seq: fmt.Sequence, priors: PriorsSource | None, cfg: SlamConfig, feed=None):
         self.seq, self.priors, self.cfg = seq, priors, cfg.resolved()
+        self.feed = feed  # perception.feed.FeedServer: one JSON line per frame to subscribers
         self.K = seq.meta.K
         self.stereo = SGMStereo(self.K[0, 0], seq.meta.baseline_m)
         self.orb = cv2.ORB_create(nfeatures=self.cfg.orb_features)
@@ -173,6 +174,8 @@ class DynamicSLAM:
                 "dets": pri.detections if pri is not None else [],
             }
             self._toc("total", t0)
+            if self.feed is not None:
+                self._publish(k)
             if bar is not None:
                 bar.update(1)
         if bar is not None:
@@ -206,6 +209,22 @@ class DynamicSLAM:
         if k % cfg.map_every == 0:
             self.map_pts.append(P[inl] @ X_prev[:3, :3].T + X_prev[:3, 3])
         return X
+
+    def _publish(self, k: int) -> None:
+        from perception.feed import frame_message
+
+        rows = [r for r in self.rows if r[0] == k]
+        targets = [
+            {
+                "id": int(r[2]),
+                "class_id": int(r[3]),
+                "position": [float(x) for x in r[4:7]],
+                "velocity": [float(x) for x in r[7:10]],
+                "moving": bool(r[10]),
+            }
+            for r in rows
+        ]
+        self.feed.publish(frame_message(k, int(self.seq.t_ns[k]), self.X[k], targets))
 
     def _smooth(self, k: int, feats: fe.Features) -> None:
         """Add frame k to the sliding window, optimise, take the refined poses."""
@@ -364,6 +383,7 @@ def run_slam(
     cfg: SlamConfig | None = None,
     progress: bool = True,
     overwrite: bool = False,
+    feed: str | None = None,
 ) -> dict:
     cfg = (cfg or SlamConfig()).resolved()
     out = Path(out)
@@ -377,11 +397,18 @@ def run_slam(
     if cfg.mode == "full" and priors is None:
         raise ValueError("full mode needs priors: --priors gt, a priors name, or socket:HOST:PORT")
     src = open_priors(seq, priors if cfg.mode == "full" else None)
-    slam = DynamicSLAM(seq, src, cfg)
+    server = None
+    if feed:
+        from perception.feed import FeedServer
+
+        server = FeedServer(feed)
+    slam = DynamicSLAM(seq, src, cfg, server)
     try:
         r = slam.run(progress)
     finally:
         if src is not None:
             src.close()
+        if server is not None:
+            server.close()
     slam.write(out, r, {"sequence": str(seq_dir), "priors": priors if cfg.mode == "full" else None})
     return json.loads((out / "run.json").read_text())

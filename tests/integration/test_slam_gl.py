@@ -74,3 +74,38 @@ def test_sliding_window_backend_runs_and_stays_accurate(seq_dir, tmp_path):
     r = run_slam(seq_dir, tmp_path / "w", "gt", SlamConfig(backend="window"), progress=False)
     assert r["frames_lost"] == 0 and "backend" in r["timing"]["per_stage_ms"]
     assert evaluate(seq_dir, tmp_path / "w")["agent"]["ate_rmse_m"] < 0.15
+
+
+def test_live_feed_while_slam_runs(seq_dir, tmp_path):
+    import json
+    import socket
+    import threading
+    import time
+
+    from perception.feed import FeedServer
+    from perception.priors import GTPriors
+    from perception.slam.system import DynamicSLAM
+
+    seq = fmt.Sequence(seq_dir)
+    srv = FeedServer("127.0.0.1:0")
+    sub = socket.create_connection(srv.address, timeout=10)
+    while srv.subscribers < 1:
+        time.sleep(0.01)
+    lines = []
+
+    def reader():
+        buf = b""
+        while buf.count(b"\n") < seq.n:
+            chunk = sub.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+        lines.extend(json.loads(x) for x in buf.split(b"\n") if x)
+
+    t = threading.Thread(target=reader)
+    t.start()
+    DynamicSLAM(seq, GTPriors(seq), SlamConfig(), srv).run(progress=False)
+    t.join(20)
+    srv.close()
+    assert [m["frame"] for m in lines] == list(range(seq.n))
+    assert any(m["targets"] for m in lines) and all(len(m["agent"]["position"]) == 3 for m in lines)

@@ -1,0 +1,67 @@
+"""The live feed on loopback: several subscribers, a stalled one never blocks the producer."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from perception.feed import FeedServer, frame_message
+
+
+def connect(server):
+    return socket.create_connection(server.address, timeout=5)
+
+
+def wait_subscribers(server, n):
+    deadline = time.time() + 5
+    while server.subscribers < n and time.time() < deadline:
+        time.sleep(0.01)
+    assert server.subscribers >= n
+
+
+def read_lines(sock, n):
+    buf = b""
+    while buf.count(b"\n") < n:
+        chunk = sock.recv(65536)
+        assert chunk, "feed closed early"
+        buf += chunk
+    return [json.loads(x) for x in buf.split(b"\n")[:n]]
+
+
+def test_two_subscribers_get_every_frame_and_a_stalled_one_does_not_block():
+    srv = FeedServer("127.0.0.1:0", queue_size=8)
+    try:
+        a, b = connect(srv), connect(srv)
+        stalled = connect(srv)  # never reads
+        wait_subscribers(srv, 3)
+        stalled.sendall(b"garbage that the feed ignores\n")
+        t0 = time.perf_counter()
+        for k in range(200):
+            msg = frame_message(k, k * 100, np.eye(4), [{"id": 1, "class_id": 2, "position": [1.0, 2.0, 0.0],
+                                                         "velocity": [0.0, 0.0, 0.0], "moving": False}])  # fmt: skip
+            srv.publish(msg)
+            if k < 5:
+                assert read_lines(a, 1)[0]["frame"] == k
+                assert read_lines(b, 1)[0]["frame"] == k
+        assert time.perf_counter() - t0 < 5.0  # the producer never waited for the stalled reader
+        assert srv.published == 200
+        m = frame_message(0, 0, np.eye(4), [{"id": 3, "class_id": 4, "position": [0, 0, 0], "velocity": [0, 0, 0],
+                                             "moving": True}])  # fmt: skip
+        assert m["targets"][0]["type"] == "helicopter" and m["agent"]["quat_wxyz"] == [1.0, 0.0, 0.0, 0.0]
+    finally:
+        srv.close()
+
+
+def test_port_in_use_is_a_clear_error():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen(1)
+    try:
+        with pytest.raises(OSError, match="live feed"):
+            FeedServer(f"127.0.0.1:{s.getsockname()[1]}")
+    finally:
+        s.close()
