@@ -228,6 +228,20 @@ def cmd_baseline(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(a: argparse.Namespace) -> int:
+    from perception.view import make_server
+
+    srv = make_server(a.port, a.feed, a.host)
+    print(f"bfm view: http://{a.host}:{srv.server_address[1]}/ (relaying {a.feed}; Ctrl-C to stop)", flush=True)
+    try:
+        srv.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        srv.server_close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bfm", description="battlefield metaverse testbed")
     sub = p.add_subparsers(dest="verb", required=True)
@@ -328,6 +342,11 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--out", required=True)
     bl.add_argument("--vocabulary", required=True, help="ORB vocabulary (.txt or .txt.gz)")
     bl.set_defaults(fn=cmd_baseline)
+    vw = sub.add_parser("view", help="a local web page drawing the live feed of `bfm slam --feed`")
+    vw.add_argument("--port", type=int, default=8765)
+    vw.add_argument("--host", default="127.0.0.1")
+    vw.add_argument("--feed", default="127.0.0.1:5600", help="the HOST:PORT given to `bfm slam --feed`")
+    vw.set_defaults(fn=cmd_view)
     e = sub.add_parser("eval", help="score priors and / or a SLAM run against the sequence's ground truth")
     e.add_argument("--seq", required=True, help="sequence folder (the ground truth)")
     e.add_argument("--run", help="run folder of `bfm slam` (trajectory.tum, targets.csv, run.json)")
