@@ -6,7 +6,7 @@ GL_PKGS := libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 
-.PHONY: setup demo test bench lint gl-packages
+.PHONY: setup demo test bench lint gl-packages test-packages
 
 setup: gl-packages $(VENV)/.installed
 
@@ -28,7 +28,12 @@ $(VENV)/.installed: pyproject.toml
 demo: setup
 	$(VENV)/bin/bfm bench --scenarios default --out runs/demo/report
 
-test: setup
+# headless Chromium for the page test (tests/e2e/test_view_chromium.py); skipped when not root
+test-packages:
+	@if ! command -v chromium >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then echo "installing chromium"; \
+	  (apt-get install -y -q chromium || (apt-get update -q && apt-get install -y -q chromium)) >/dev/null; fi
+
+test: setup test-packages
 	$(PY) -m pytest -q tests
 
 bench: setup

@@ -3,7 +3,8 @@
 The server subscribes to the JSON-lines feed of `bfm slam --feed` and relays each line to the
 browser as a server-sent event (``GET /events``); ``GET /`` is the page: a canvas with the
 agent's trajectory and the targets on the ground plane (x, y), coloured by type and labelled,
-updated as messages arrive (the paper's front-end window, Fig. 14d). Loopback by default.
+updated as messages arrive (the paper's front-end window, Fig. 14d). ``/?frames=N`` stops after
+N frames (for snapshots and the headless browser test). Loopback by default.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import queue
 import socket
 import threading
 import time
+import urllib.parse
 
 from perception.protocol import parse_address
 
@@ -48,9 +50,12 @@ function draw() {
   }
 }
 const es = new EventSource("/events");
+const maxFrames = Number(new URLSearchParams(location.search).get("frames") || 0);  // ?frames=N: stop after N
 es.onmessage = ev => {
   const m = JSON.parse(ev.data);
+  if (!m.agent) return;  // not a frame message
   frames += 1;
+  if (maxFrames && frames >= maxFrames) es.close();
   agent.push(m.agent.position);
   for (const t of m.targets) {
     targets[t.id] = targets[t.id] || {path: [], type: t.type, class_id: t.class_id};
@@ -58,6 +63,7 @@ es.onmessage = ev => {
   }
   document.getElementById("status").textContent = "frame " + m.frame + ", " + Object.keys(targets).length + " targets";
   draw();
+  document.body.dataset.drawn = String(window.bfm.points());
 };
 es.onerror = () => { document.getElementById("status").textContent = "feed lost, retrying"; };
 </script></body></html>
@@ -124,14 +130,15 @@ def make_server(port: int, feed: str, host: str = "127.0.0.1") -> http.server.Th
             pass
 
         def do_GET(self):  # noqa: N802 - http.server's name
-            if self.path in ("/", "/index.html"):
+            path = urllib.parse.urlparse(self.path).path
+            if path in ("/", "/index.html"):
                 body = PAGE.encode()
                 self.send_response(200)
                 self.send_header("Content-Type", "text/html; charset=utf-8")
                 self.send_header("Content-Length", str(len(body)))
                 self.end_headers()
                 self.wfile.write(body)
-            elif self.path == "/events":
+            elif path == "/events":
                 self.send_response(200)
                 self.send_header("Content-Type", "text/event-stream")
                 self.send_header("Cache-Control", "no-cache")
