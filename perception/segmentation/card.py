@@ -72,8 +72,9 @@ def card(run: Path, scores: Path, weights: Path, data: Path | None = None) -> st
             for v in val
         ),
         "",
-        "This is an early checkpoint: far from the targets. Resume it with `bfm train-seg ... --resume --steps N`"
-        " (the checkpoint is not shipped; model.pt can seed a new run) or train on a GPU.",
+        "An early model, far from the targets. Continue from it with `bfm train-seg --data DIR --out NEW "
+        f"--init {weights}` (the optimiser checkpoint is not shipped), or train a larger preset on a GPU.",
+        "Wall time is summed from the logged images/s of each step (steps redone after a restart count twice).",
         "",
     ]
     return "\n".join(L)
