@@ -26,9 +26,7 @@ def test_small_benchmark_within_thresholds(tmp_path):
         for name, bound in metrics.items():
             v = got[scen].get(name)
             if v is None:
-                if name in ("miou", "map", "class_accuracy"):
-                    continue  # learned priors only where weights ship
-                failures.append(f"{scen}.{name}: missing")
+                failures.append(f"{scen}.{name}: missing (are assets/models/seg-cpu-small.pt there?)")
             elif "max" in bound and v > bound["max"]:
                 failures.append(f"{scen}.{name} = {v:.4f} > {bound['max']}")
             elif "min" in bound and v < bound["min"]:
