@@ -401,7 +401,10 @@ def run_slam(
     if feed:
         from perception.feed import FeedServer
 
-        server = FeedServer(feed)
+        try:
+            server = FeedServer(feed)
+        except OSError as e:  # the feed is an extra: SLAM goes on without it
+            print(f"bfm slam: warning: {e}; running without the live feed", file=sys.stderr)
     slam = DynamicSLAM(seq, src, cfg, server)
     try:
         r = slam.run(progress)

@@ -65,3 +65,37 @@ def test_port_in_use_is_a_clear_error():
             FeedServer(f"127.0.0.1:{s.getsockname()[1]}")
     finally:
         s.close()
+
+
+def test_slam_goes_on_when_the_feed_port_is_taken(monkeypatch, capsys, tmp_path):
+    import perception.slam.system as sy
+
+    calls = {}
+
+    class FakeSlam:
+        def __init__(self, seq, src, cfg, feed):
+            calls["feed"] = feed
+
+        def run(self, progress):
+            return {"frames": 0, "lost": [], "seconds": 1.0, "fps": 0.0}
+
+        def write(self, out, r, extra):
+            (tmp_path / "run.json").write_text('{"ok": true}')
+
+    class FakeSeq:
+        modalities = ("cam1/rgb",)
+
+        def __init__(self, d):
+            pass
+
+    monkeypatch.setattr(sy, "DynamicSLAM", FakeSlam)
+    monkeypatch.setattr(sy.fmt, "Sequence", FakeSeq)
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen(1)
+    try:
+        sy.run_slam("seq", tmp_path, None, sy.SlamConfig(mode="static"), progress=False, overwrite=True,
+                    feed=f"127.0.0.1:{s.getsockname()[1]}")  # fmt: skip
+    finally:
+        s.close()
+    assert calls["feed"] is None and "running without the live feed" in capsys.readouterr().err
