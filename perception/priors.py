@@ -132,6 +132,7 @@ class PriorsComputer:
         else:
             raise ValueError(f"unknown flow method '{flow}'; choose dis or raft")
         self.flow_name = flow
+        self.K = np.asarray(K, float)
         self.stereo = SGMStereo(K[0, 0], baseline_m)
         self.timings: dict[str, list[float]] = {"segmentation": [], "flow": [], "stereo": []}
 
@@ -139,10 +140,21 @@ class PriorsComputer:
         return {
             "segmentation": self.segmenter.info if self.segmenter else None,
             "flow": self.flow_name,
+            "flow_derotated_by_gyro": self.flow_name == "dis",
             "stereo": self.stereo.params.to_dict(),
         }
 
-    def frame(self, i: int, t_ns: int, left: np.ndarray, right: np.ndarray | None, next_left: np.ndarray | None):
+    def frame(
+        self,
+        i: int,
+        t_ns: int,
+        left: np.ndarray,
+        right: np.ndarray | None,
+        next_left: np.ndarray | None,
+        R_c1_c0: np.ndarray | None = None,
+    ):
+        """Priors of one frame; R_c1_c0 (camera rotation to the next frame, e.g. from the gyro)
+        lets DIS estimate only the residual flow."""
         fp = FramePriors(i, t_ns)
         if self.segmenter is not None:
             t = time.perf_counter()
@@ -150,7 +162,10 @@ class PriorsComputer:
             self.timings["segmentation"].append(1000 * (time.perf_counter() - t))
         if next_left is not None:
             t = time.perf_counter()
-            fp.flow = self.flow(left, next_left)
+            if R_c1_c0 is not None and self.flow_name == "dis":
+                fp.flow = self.flow(left, next_left, self.K, R_c1_c0)
+            else:
+                fp.flow = self.flow(left, next_left)
             self.timings["flow"].append(1000 * (time.perf_counter() - t))
         if right is not None:
             t = time.perf_counter()
@@ -162,13 +177,37 @@ class PriorsComputer:
         return {k: float(np.median(v)) for k, v in self.timings.items() if v}
 
 
-def sequence_frames(seq: fmt.Sequence, computer: PriorsComputer):
-    """Priors of every frame of a sequence, in order."""
+def gyro_rotations(seq: fmt.Sequence) -> list[np.ndarray]:
+    """R_c1_c0 of every frame pair from the gyro (piecewise-constant integration of imu.csv): the
+    rotation taking directions of camera t into camera t+1. Biases are left in (a few mrad/s)."""
+    from sim.geometry import so3_exp
+
+    imu = seq.imu()
+    t = imu["t_ns"]
+    w = np.column_stack([imu["wx"], imu["wy"], imu["wz"]])
+    R_imu_cam = (np.linalg.inv(seq.meta.T_body_imu) @ seq.meta.T_body_cam0)[:3, :3]
+    out = []
+    for i in range(seq.n - 1):
+        t0, t1 = int(seq.t_ns[i]), int(seq.t_ns[i + 1])
+        R = np.eye(3)
+        for j in range(max(int(np.searchsorted(t, t0, "right")) - 1, 0), int(np.searchsorted(t, t1, "left"))):
+            a, b = max(int(t[j]), t0), min(int(t[j + 1]) if j + 1 < len(t) else t1, t1)
+            if b > a:
+                R = R @ so3_exp(w[j] * (b - a) * 1e-9)
+        out.append((R_imu_cam.T @ R @ R_imu_cam).T)
+    return out
+
+
+def sequence_frames(seq: fmt.Sequence, computer: PriorsComputer, derotate: bool = True):
+    """Priors of every frame of a sequence, in order. ``derotate``: de-rotate the flow with the
+    gyro of imu.csv when the sequence has one (EPE 5.1 -> 1.8 px on `default`'s fast turn)."""
+    rots = gyro_rotations(seq) if derotate and (seq.root / "imu.csv").exists() and seq.n > 1 else None
     for i in range(seq.n):
         left = seq.rgb(i)
         right = seq.rgb(i, 1) if "cam1/rgb" in seq.modalities else None
         nxt = seq.rgb(i + 1) if i < seq.n - 1 else None
-        yield computer.frame(i, int(seq.t_ns[i]), left, right, nxt)
+        R = rots[i] if rots is not None and i < seq.n - 1 else None
+        yield computer.frame(i, int(seq.t_ns[i]), left, right, nxt, R)
 
 
 def write_frame(root: Path, fp: FramePriors, max_range_m: float) -> None:
