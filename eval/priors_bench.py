@@ -52,16 +52,18 @@ def run(data: Path | None, weights: Path | None, seqs: list[Path], out: Path, ma
         iou_curve_png(ious, out / "iou_curve.png", f"instance segmentation IoU, {len(ious)} matched test instances")
     if seqs:
         from perception.flow.dis import DISFlow
+        from perception.priors import gyro_rotations
         from perception.stereo.sgm import SGMStereo
 
         flow, fs, ds, tf, ts = DISFlow(), FlowScore(), DepthScore(200.0), [], []
         for sp in seqs:
             sq = fmt.Sequence(sp)
             st = SGMStereo(sq.meta.K[0, 0], sq.meta.baseline_m)
+            rots = gyro_rotations(sq)  # the flow prior is DIS on the gyro-de-rotated pair
             for i in range(sq.n - 1):
                 a, b, r = sq.rgb(i), sq.rgb(i + 1), sq.rgb(i, 1)
                 t = time.perf_counter()
-                f = flow(a, b)
+                f = flow(a, b, sq.meta.K, rots[i])
                 tf.append(1000 * (time.perf_counter() - t))
                 t = time.perf_counter()
                 d = st(a, r)
