@@ -280,4 +280,7 @@ def summary_json(res: dict) -> dict:
         seg = e.get("priors", {}).get("segmentation")
         if seg:
             out[name].update(miou=seg["miou"], map=seg["map"], class_accuracy=seg["class_accuracy"])
+        learned = e["runs"].get("full (learned priors)", {})
+        if "agent" in learned:
+            out[name]["learned_ate_rmse_m"] = learned["agent"]["ate_rmse_m"]
     return out
