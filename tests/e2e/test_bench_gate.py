@@ -15,8 +15,9 @@ THRESHOLDS = Path(__file__).resolve().parents[2] / "eval" / "thresholds.json"
 def test_small_benchmark_within_thresholds(tmp_path):
     from eval.bench import run_bench, summary_json
 
+    variants = ["full (GT priors)", "full (learned priors)", "static baseline"]
     r = run_bench(["default"], tmp_path / "report", frames=30, cache=tmp_path / "cache", progress=False,
-                  variants=["full (GT priors)", "full (learned priors)", "static baseline"], orbslam3=False)  # fmt: skip
+                  variants=variants, orbslam3=False)  # fmt: skip
     got = summary_json(r)
     limits = json.loads(THRESHOLDS.read_text())
     failures = []
