@@ -73,14 +73,13 @@ def score_priors(seq: fmt.Sequence, priors: fmt.Priors) -> dict:
 
 
 def score_run(seq: fmt.Sequence, run: fmt.Run) -> dict:
-    if len(run.t_ns) != seq.n and not np.isin(run.t_ns, seq.t_ns).all():
+    foreign = ~np.isin(run.t_ns, seq.t_ns)
+    if foreign.any():
         raise EvalError(
-            f"{run.root / 'trajectory.tum'}: {len(run.t_ns)} poses whose times are not the frames of "
-            f"{seq.root} ({seq.n} frames): the run and the sequence do not belong together"
+            f"{run.root / 'trajectory.tum'}: {int(foreign.sum())} of {len(run.t_ns)} pose times (first "
+            f"{run.t_ns[foreign][:3].tolist()} ns) are not frames of {seq.root} ({seq.n} frames): "
+            "the run and the sequence do not belong together"
         )
-    if not np.isin(run.t_ns, seq.t_ns).all():
-        bad = run.t_ns[~np.isin(run.t_ns, seq.t_ns)][:3]
-        raise EvalError(f"{run.root / 'trajectory.tum'}: times {bad.tolist()} ns are not frames of {seq.root}")
     lost_frames = set(int(f) for f in run.meta.get("lost", []))
     frame_of = {int(t): i for i, t in enumerate(seq.t_ns)}
     lost = np.array([frame_of[int(t)] in lost_frames for t in run.t_ns])

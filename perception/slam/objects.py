@@ -32,7 +32,6 @@ HALF_DEPTH_M = {1: 1.3, 2: 1.7, 3: 1.3, 4: 1.0, 5: 0.4, 6: 0.9, 7: 1.3, 8: 1.25}
 class Track:
     id: int
     votes: Counter = field(default_factory=Counter)
-    history: list = field(default_factory=list)  # (frame, t_s, position (3,))
     last_mask: np.ndarray | None = None
     last_frame: int = -1
     filter: CVFilter | None = None
@@ -40,19 +39,6 @@ class Track:
     @property
     def class_id(self) -> int:
         return self.votes.most_common(1)[0][0]
-
-    def velocity(self, window_s: float = 0.6) -> np.ndarray:
-        """Least-squares slope of the recent positions (m/s), 0 with fewer than 2."""
-        if len(self.history) < 2:
-            return np.zeros(3)
-        t_last = self.history[-1][1]
-        pts = [(t, p) for _, t, p in self.history if t_last - t <= window_s]
-        if len(pts) < 2:
-            pts = [(t, p) for _, t, p in self.history[-2:]]
-        t = np.array([x[0] for x in pts])
-        P = np.array([x[1] for x in pts])
-        tc = t - t.mean()
-        return (tc[:, None] * (P - P.mean(0))).sum(0) / max((tc**2).sum(), 1e-9)
 
 
 def scene_flow_moving(

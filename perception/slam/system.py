@@ -114,7 +114,6 @@ class DynamicSLAM:
             for f in self.window.frames:
                 f.X = A @ f.X
         for t in self.tracker.tracks.values():
-            t.history = [(f, ts, A[:3, :3] @ p) for f, ts, p in t.history]
             if t.filter is not None:
                 R6 = np.kron(np.eye(2), A[:3, :3])
                 t.filter.x = R6 @ t.filter.x
@@ -246,17 +245,24 @@ class DynamicSLAM:
         # constant velocity: camera k-1 -> k moves as camera k-2 -> k-1 did
         guess = inv_T(self.X[-1]) @ self.X[-2] if len(self.X) >= 2 else np.eye(4)
         if self.imu_on and self.imu_ready:
-            pim = self.imu.preintegrate(self.params, int(self.seq.t_ns[k - 1]), int(self.seq.t_ns[k]))
+            pim = self._preintegrated(k)
             T_wb, _ = predict(pim, X_prev @ self.T_cam_body, self.v)
             X_pred = T_wb @ inv_T(self.T_cam_body)
             T_pred = inv_T(X_pred) @ X_prev
             return T_pred, T_pred
         return guess, None
 
+    def _preintegrated(self, k: int):
+        """The IMU preintegrated over frames k-1 -> k (computed once per interval)."""
+        if getattr(self, "_pim_k", None) != k:
+            self._pim = self.imu.preintegrate(self.params, int(self.seq.t_ns[k - 1]), int(self.seq.t_ns[k]))
+            self._pim_k = k
+        return self._pim
+
     def _imu_update(self, k: int) -> None:
         cfg = self.cfg
         t0, t1 = int(self.seq.t_ns[k - 1]), int(self.seq.t_ns[k])
-        pim = self.imu.preintegrate(self.params, t0, t1)
+        pim = self._preintegrated(k)
         if not self.imu_ready:
             self.pims.append(pim)  # interval i of the window is frames init_start + i -> + i + 1
             if len(self.pims) >= cfg.init_frames:
@@ -317,7 +323,6 @@ class DynamicSLAM:
             c = centroid(masks[tag], depth, self.K, self.X[-1], track.class_id)
             if c is None:
                 continue
-            track.history.append((k, t_s, c))
             tests = self.moving.get(track.id, [])
             moving = int(sum(tests[-3:]) * 2 > len(tests[-3:])) if tests else 0
             sigma = position_sigma_m(
