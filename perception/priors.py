@@ -84,9 +84,14 @@ class GTPriors(PriorsSource):
 
 def gt_priors_frame(seq: fmt.Sequence, i: int, min_pixels: int = 1) -> FramePriors:
     inst = seq.instance(i)
+    flow = seq.flow(i) if i < seq.n - 1 and "cam0/flow" in seq.modalities else None
+    return FramePriors(i, int(seq.t_ns[i]), inst, gt_detections(inst, seq.meta.class_of, min_pixels), flow, None)
+
+
+def gt_detections(inst: np.ndarray, class_of: dict[int, int], min_pixels: int = 1) -> list[dict]:
+    """Detections (class, score 1, box) of the instances of a ground-truth instance image."""
     ids, counts = np.unique(inst[inst > 0], return_counts=True)
     dets = []
-    class_of = seq.meta.class_of
     for j, c in zip(ids.tolist(), counts.tolist(), strict=True):
         if c < min_pixels:
             continue
@@ -99,8 +104,7 @@ def gt_priors_frame(seq: fmt.Sequence, i: int, min_pixels: int = 1) -> FramePrio
                 "box_xyxy": [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)],
             }
         )
-    flow = seq.flow(i) if i < seq.n - 1 and "cam0/flow" in seq.modalities else None
-    return FramePriors(i, int(seq.t_ns[i]), inst, dets, flow, None)
+    return dets
 
 
 class PriorsComputer:
@@ -161,17 +165,22 @@ class PriorsComputer:
             fp.instance, fp.detections = self.segmenter(left)
             self.timings["segmentation"].append(1000 * (time.perf_counter() - t))
         if next_left is not None:
-            t = time.perf_counter()
-            if R_c1_c0 is not None and self.flow_name == "dis":
-                fp.flow = self.flow(left, next_left, self.K, R_c1_c0)
-            else:
-                fp.flow = self.flow(left, next_left)
-            self.timings["flow"].append(1000 * (time.perf_counter() - t))
+            fp.flow = self.flow_between(left, next_left, R_c1_c0)
         if right is not None:
             t = time.perf_counter()
             fp.depth_m = self.stereo(left, right)
             self.timings["stereo"].append(1000 * (time.perf_counter() - t))
         return fp
+
+    def flow_between(self, left: np.ndarray, next_left: np.ndarray, R_c1_c0: np.ndarray | None = None) -> np.ndarray:
+        """Dense flow left -> next_left (float32 (H, W, 2)), de-rotated by R_c1_c0 where DIS runs."""
+        t = time.perf_counter()
+        if R_c1_c0 is not None and self.flow_name == "dis":
+            flow = self.flow(left, next_left, self.K, R_c1_c0)
+        else:
+            flow = self.flow(left, next_left)
+        self.timings["flow"].append(1000 * (time.perf_counter() - t))
+        return flow
 
     def ms_per_frame(self) -> dict[str, float]:
         return {k: float(np.median(v)) for k, v in self.timings.items() if v}
@@ -180,22 +189,22 @@ class PriorsComputer:
 def gyro_rotations(seq: fmt.Sequence) -> list[np.ndarray]:
     """R_c1_c0 of every frame pair from the gyro (piecewise-constant integration of imu.csv): the
     rotation taking directions of camera t into camera t+1. Biases are left in (a few mrad/s)."""
-    from sim.geometry import so3_exp
-
     imu = seq.imu()
-    t = imu["t_ns"]
     w = np.column_stack([imu["wx"], imu["wy"], imu["wz"]])
     R_imu_cam = (np.linalg.inv(seq.meta.T_body_imu) @ seq.meta.T_body_cam0)[:3, :3]
-    out = []
-    for i in range(seq.n - 1):
-        t0, t1 = int(seq.t_ns[i]), int(seq.t_ns[i + 1])
-        R = np.eye(3)
-        for j in range(max(int(np.searchsorted(t, t0, "right")) - 1, 0), int(np.searchsorted(t, t1, "left"))):
-            a, b = max(int(t[j]), t0), min(int(t[j + 1]) if j + 1 < len(t) else t1, t1)
-            if b > a:
-                R = R @ so3_exp(w[j] * (b - a) * 1e-9)
-        out.append((R_imu_cam.T @ R @ R_imu_cam).T)
-    return out
+    return [gyro_rotation(imu["t_ns"], w, int(seq.t_ns[i]), int(seq.t_ns[i + 1]), R_imu_cam) for i in range(seq.n - 1)]
+
+
+def gyro_rotation(t_ns: np.ndarray, gyro: np.ndarray, t0: int, t1: int, R_imu_cam: np.ndarray) -> np.ndarray:
+    """R_c1_c0 over [t0, t1) from gyro samples (each holds until the next one)."""
+    from sim.geometry import so3_exp
+
+    R = np.eye(3)
+    for j in range(max(int(np.searchsorted(t_ns, t0, "right")) - 1, 0), int(np.searchsorted(t_ns, t1, "left"))):
+        a, b = max(int(t_ns[j]), t0), min(int(t_ns[j + 1]) if j + 1 < len(t_ns) else t1, t1)
+        if b > a:
+            R = R @ so3_exp(gyro[j] * (b - a) * 1e-9)
+    return (R_imu_cam.T @ R @ R_imu_cam).T
 
 
 def sequence_frames(seq: fmt.Sequence, computer: PriorsComputer, derotate: bool = True):

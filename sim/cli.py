@@ -228,6 +228,38 @@ def cmd_baseline(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(a: argparse.Namespace) -> int:
+    from eval.closedloop import run_closed_loop
+    from perception.slam.system import SlamConfig
+    from sim.policies import parse_waypoints
+
+    wp = parse_waypoints(a.waypoints) if a.waypoints else None
+    seg = None if a.seg_weights in (None, "") else a.seg_weights
+    r = run_closed_loop(
+        a.scenario,
+        a.policy,
+        a.out,
+        a.steps,
+        a.seed,
+        a.priors,
+        SlamConfig(mode=a.mode, imu=a.imu),
+        a.size,
+        wp,
+        seg,
+        a.feed,
+        a.overwrite,
+        progress=not a.quiet,
+    )
+    ep = r["closed_loop"]
+    end = "terminated" if ep["terminated"] else "time limit"
+    print(
+        f"wrote {a.out} (+ {a.out}/sequence): {ep['steps']} steps ({end}), reward {ep['reward']:.1f}, "
+        f"{len(ep['targets_localised'])} targets localised, {r['frames_lost']} frames lost, "
+        f"{ep['loop_steps_per_s']:.2f} steps/s; score it: bfm eval --seq {a.out}/sequence --run {a.out}"
+    )
+    return 0
+
+
 def cmd_view(a: argparse.Namespace) -> int:
     from perception.view import make_server
 
@@ -342,6 +374,22 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--out", required=True)
     bl.add_argument("--vocabulary", required=True, help="ORB vocabulary (.txt or .txt.gz)")
     bl.set_defaults(fn=cmd_baseline)
+    rn = sub.add_parser("run", help="closed loop: a policy drives the agent on the online SLAM output")
+    rn.add_argument("--scenario", required=True, help="preset name or YAML path")
+    rn.add_argument("--policy", required=True, choices=["patrol", "waypoints", "track"])
+    rn.add_argument("--out", required=True, help="run folder (the sequence lived through goes to OUT/sequence)")
+    rn.add_argument("--steps", type=int, help="steps of the episode (default: the scenario's frames - 1)")
+    rn.add_argument("--seed", type=int, default=0, help="episode seed (reset(seed=...))")
+    rn.add_argument("--priors", choices=["learned", "gt"], default="learned", help="online priors")
+    rn.add_argument("--seg-weights", help="segmentation weights for learned priors (default: the shipped model)")
+    rn.add_argument("--waypoints", help="for --policy waypoints: X,Y;X,Y;... in map metres")
+    rn.add_argument("--mode", choices=["full", "static"], default="full")
+    rn.add_argument("--imu", choices=["loose", "off"], default="loose")
+    rn.add_argument("--size", type=_size, help="image size WxH (default: the scenario's)")
+    rn.add_argument("--feed", metavar="HOST:PORT", help="publish a JSON line per frame to local subscribers")
+    rn.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    rn.add_argument("--quiet", action="store_true")
+    rn.set_defaults(fn=cmd_run)
     vw = sub.add_parser("view", help="a local web page drawing the live feed of `bfm slam --feed`")
     vw.add_argument("--port", type=int, default=8765)
     vw.add_argument("--host", default="127.0.0.1")

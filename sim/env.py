@@ -14,9 +14,20 @@ Reward: +1 for each target localised for the first time (seen in the left image 
 collision (within ``collision_m`` of a target or on leaving the map), ``truncated`` at the
 scenario's frame count (or ``max_steps``). ``info`` carries the ground truth: agent pose,
 target poses, velocities, which targets are localised. Seeding only through ``reset(seed=...)``.
+The observation of ``reset`` holds the IMU samples of the camera period up to t = 0 (the agent
+stands still before the episode).
+
+``record=DIR`` writes the episode in the sequence format (sim.format, the layout of `bfm
+generate`: images, depth, instances, GT flow, objects, COCO, the IMU the agent received) as it
+runs; it is complete once the environment is closed or reset. One episode per folder: a second
+``reset`` of a recording environment is refused. ``info["instance"]`` (uint16 tags of the left
+image) and ``info["gt_flow_prev"]`` (GT flow from the previous frame to this one, or None) then
+carry the ground-truth perception, e.g. for SLAM on ground-truth priors in the loop.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -43,6 +54,7 @@ class ReconEnv(gym.Env):
         localise_range_m: float = 150.0,
         collision_m: float = 4.0,
         max_steps: int | None = None,
+        record: str | None = None,
     ):
         over = {"camera": {"width": size[0], "height": size[1]}} if size else None
         self.cfg = config.load(scenario, over)
@@ -63,7 +75,7 @@ class ReconEnv(gym.Env):
                 "right": spaces.Box(0, 255, (H, W, 3), np.uint8),
                 # rows [t_s, gyro (rad/s, a 2000 deg/s MEMS range), accel (m/s^2, a 16 g range)]
                 "imu": spaces.Box(
-                    np.tile(np.float32([0.0] + [-35.0] * 3 + [-160.0] * 3), (self.ratio, 1)),
+                    np.tile(np.float32([-1.0] + [-35.0] * 3 + [-160.0] * 3), (self.ratio, 1)),
                     np.tile(np.float32([1e6] + [35.0] * 3 + [160.0] * 3), (self.ratio, 1)),
                     dtype=np.float32,
                 ),
@@ -73,6 +85,9 @@ class ReconEnv(gym.Env):
         self.max_steps = max_steps if max_steps is not None else self.cfg.frames - 1
         self._renderer = self._labeller = None
         self._world = None
+        self.record = record
+        self._writer = None
+        self._recorded = False
 
     # ------------------------------------------------------------------ episode
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -80,9 +95,12 @@ class ReconEnv(gym.Env):
         from sim.mjcf import compile_world
         from sim.render import SceneRenderer, import_mujoco
 
+        if self.record is not None and (self._writer is not None or self._recorded):
+            raise RuntimeError(f"record={self.record} holds one episode: make a new environment per recorded episode")
         self.close()
         mujoco = import_mujoco()
         world_seed = int(self.np_random.integers(0, 2**31 - 1))
+        self._world_seed = world_seed
         self._world = build_world(self.cfg, world_seed)
         self._comp = compile_world(self._world)
         self._data = mujoco.MjData(self._comp.model)
@@ -92,8 +110,11 @@ class ReconEnv(gym.Env):
         xy, yaw = w.agent.planar(0.0)
         self._t = 0.0
         self._step = 0
-        self._hist_t = [-0.01, 0.0]  # the agent's (t, x, y, yaw, z offset) at the IMU rate
-        self._hist = [np.array([xy[0, 0], xy[0, 1], yaw[0], 0.0])] * 2
+        # the agent's (t, x, y, yaw, z offset) at the IMU rate, at rest over the period before t = 0;
+        # times are whole IMU periods (n / imu_hz), so recorded timestamps fall on the IMU grid
+        self._n_imu = 0
+        self._hist_t = [n / self.cfg.imu.hz for n in range(-self.ratio, 1)]
+        self._hist = [np.array([xy[0, 0], xy[0, 1], yaw[0], 0.0])] * (self.ratio + 1)
         self._alt = w.agent.ride_height
         self._localised: set[int] = set()
         self._imu_rng = np.random.default_rng([world_seed, 2])
@@ -101,7 +122,14 @@ class ReconEnv(gym.Env):
             self._imu_rng.normal(0, self.cfg.imu.gyro_bias_init, 3),
             self._imu_rng.normal(0, self.cfg.imu.accel_bias_init, 3),
         )
-        obs, _ = self._observe(np.zeros((self.ratio, 7), np.float32))
+        if self.record is not None:
+            from sim.generate import SequenceWriter, prepare_output
+
+            prepare_output(Path(self.record), overwrite=False)
+            self._writer = SequenceWriter(Path(self.record), w, self._comp, "full", {"closed_loop": True})
+            self._imu_log = []
+        imu = self._imu_samples()
+        obs, _ = self._observe(imu)
         return obs, self._info()
 
     def step(self, action):
@@ -113,7 +141,8 @@ class ReconEnv(gym.Env):
             yaw = yaw + a[1] * dt
             if self.uav:
                 dz = dz + a[2] * dt
-            self._hist_t.append(self._hist_t[-1] + dt)
+            self._n_imu += 1
+            self._hist_t.append(self._n_imu / self.cfg.imu.hz)
             self._hist.append(np.array([x, y, yaw, dz]))
         self._t = self._hist_t[-1]
         self._step += 1
@@ -171,15 +200,28 @@ class ReconEnv(gym.Env):
         accel = f + ba + self._imu_rng.normal(0, c.accel_noise_density / np.sqrt(dt), (n, 3))
         out = np.column_stack([t, gyro, accel]).astype(np.float32)
         lo, hi = self.observation_space["imu"].low[0], self.observation_space["imu"].high[0]
-        return np.clip(out, lo, hi)  # a real IMU saturates at its range
+        out = np.clip(out, lo, hi)  # a real IMU saturates at its range
+        if self._writer is not None:  # the recording holds what the agent received, from t = 0 on
+            keep = t >= -1e-12
+            self._imu_log.append((t[keep], out[keep, 1:4], out[keep, 4:7], bg[keep], ba[keep]))
+        return out
 
     def _observe(self, imu: np.ndarray):
         snap = self._world.sample(np.array([self._t]))
         snap.T_world_body[0] = self._agent_T(self._t)
-        self._comp.pose(self._data, snap, 0)
+        body_T = self._comp.pose(self._data, snap, 0)
         left = self._renderer.rgb(self._data, self._comp.cam_ids[0])
         right = self._renderer.rgb(self._data, self._comp.cam_ids[1])
-        geom, _ = self._labeller.geom_ids_depth(self._data, self._comp.cam_ids[0], with_depth=False)
+        geom, depth = self._labeller.geom_ids_depth(
+            self._data, self._comp.cam_ids[0], with_depth=self._writer is not None
+        )
+        if self._writer is not None:
+            targets = {tid: (v[0][0], v[1][0]) for tid, v in snap.targets.items()}
+            t_ns = int(self._world.t_ns[0]) + int(round(self._t * 1e9))
+            inst, self._gt_flow_prev = self._writer.frame(
+                t_ns, snap.T_world_body[0], body_T, left, right, geom, depth, targets
+            )
+            self._instance = inst
         inst = np.where(geom >= 0, self._comp.geom_instance[np.maximum(geom, 0)], 0)
         ids, counts = np.unique(inst[inst > 0], return_counts=True)
         self._last = left
@@ -204,7 +246,30 @@ class ReconEnv(gym.Env):
             "T_world_cam0": (T @ self._world.rig.T_body_cam0).tolist(),
             "targets": targets,
             "localised": sorted(self._localised),
+            **({"instance": self._instance, "gt_flow_prev": self._gt_flow_prev} if self._writer is not None else {}),
         }
+
+    def planned_route(self, step_m: float = 1.0) -> np.ndarray:
+        """The scenario's planned route on the ground plane, (N, 2) map metres about ``step_m``
+        apart: the path its scripted agent drives over the scenario's duration (what ``patrol``
+        follows)."""
+        if self._world is None:
+            raise RuntimeError("call reset() first: the world is built there")
+        agent = self._world.agent
+        T = (self.cfg.frames - 1) / self.cfg.camera.hz
+        n = max(2, int(T * max(self.cfg.agent.speed_mps, 1.0) / step_m) + 1)
+        xy, _ = agent.planar(np.linspace(0.0, T, n))
+        return np.asarray(xy, float)
+
+    def sensor_meta(self):
+        """The episode's sensor description as sim.format.Meta (what a sequence's meta.json holds:
+        K, baseline, T_body_cam0, rates, IMU noise, the instances), for perception in the loop."""
+        from sim import format as fmt
+        from sim.generate import sequence_meta
+
+        if self._world is None:
+            raise RuntimeError("call reset() first: the world is built there")
+        return fmt.meta_from_dict(sequence_meta(self._world, self._world_seed, "full", self._step + 1), "env")
 
     def render(self):
         if self.render_mode == "rgb_array":
@@ -212,7 +277,19 @@ class ReconEnv(gym.Env):
         return None
 
     def close(self):
+        if self._writer is not None:
+            self._finish_recording()
         for r in (self._renderer, self._labeller):
             if r is not None:
                 r.close()
         self._renderer = self._labeller = None
+
+    def _finish_recording(self) -> None:
+        w, self._writer = self._writer, None
+        try:
+            cols = [np.concatenate([x[i] for x in self._imu_log]) for i in range(5)]
+            imu_ns = int(self._world.t_ns[0]) + np.rint(cols[0] * 1e9).astype(np.int64)  # times n / imu_hz
+            w.finish(self._world_seed, imu_ns, *cols[1:])
+        finally:
+            w.close()
+            self._recorded = True

@@ -374,7 +374,11 @@ class Meta:
 
 
 def parse_meta(path: Path) -> Meta:
-    m = read_json(path)
+    return meta_from_dict(read_json(path), path)
+
+
+def meta_from_dict(m: dict, path: Path | str = "meta.json") -> Meta:
+    """Check and parse the content of a meta.json (``path`` names it in errors)."""
     if not isinstance(m, dict):
         raise FormatError(f"{path}: expected a JSON object")
     if type(m.get("schema_version")) is not int or m["schema_version"] != SCHEMA_VERSION:

@@ -92,8 +92,6 @@ def generate(
     meta.json lists the per-frame folders written under "modalities"."""
     if modalities not in fmt.MODALITY_SETS:
         raise ValueError(f"modalities must be one of {', '.join(fmt.MODALITY_SETS)}, got {modalities!r}")
-    stereo = "cam1/rgb" in fmt.MODALITY_SETS[modalities]
-    flow = "cam0/flow" in fmt.MODALITY_SETS[modalities]
     from sim.mjcf import compile_world
     from sim.render import SceneRenderer, import_mujoco
 
@@ -107,97 +105,148 @@ def generate(
 
     data = mujoco.MjData(comp.model)
     rig = world.rig
-    W, H = rig.width, rig.height
-    K = rig.K
     n = cfg.frames
-    t_ns = world.t_ns
-    T_body_cam0 = rig.T_body_cam0
-    class_of = {tg.id: tg.class_id for tg in world.targets}
-    ds = fmt.DEPTH_SCALE_M
-    cam_T, body_T_list, obj_rows, annotations = [], [], [], []
-    seen: set[int] = set()
-    pool = ThreadPoolExecutor(max_workers=2)
-    jobs = []
     bar = _progress(n, progress)
-    renderer = SceneRenderer(comp.model, W, H, shadows=cfg.render.shadows, fog=world.haze > 0)
-    labeller = SceneRenderer(comp.model, W, H, multisample=False)  # ids and depth from one exact pass
+    writer = SequenceWriter(out, world, comp, modalities)
+    renderer = SceneRenderer(comp.model, rig.width, rig.height, shadows=cfg.render.shadows, fog=world.haze > 0)
+    labeller = SceneRenderer(comp.model, rig.width, rig.height, multisample=False)  # ids and depth, one exact pass
     try:
-        prev = None
         t_loop = time.perf_counter()
         snap = world.sample()
         for i in range(n):
             body_T = comp.pose(data, snap, i)
-            T_wb = snap.T_world_body[i]
-            T_wc0 = T_wb @ T_body_cam0
             rgb0 = renderer.rgb(data, comp.cam_ids[0])
-            rgb1 = renderer.rgb(data, comp.cam_ids[1]) if stereo else None
+            rgb1 = renderer.rgb(data, comp.cam_ids[1]) if writer.stereo else None
             geom, depth_f = labeller.geom_ids_depth(data, comp.cam_ids[0])
-            body = np.where(geom >= 0, comp.model.geom_bodyid[np.maximum(geom, 0)], -1)
-            inst = np.where(geom >= 0, comp.geom_instance[np.maximum(geom, 0)], 0).astype(np.uint16)
-            depth_q = fmt.encode_depth(depth_f, rig.max_range_m, ds)
-            depth_m = fmt.decode_depth(depth_q, ds)
-            jobs += [
-                pool.submit(fmt.write_png, out / "cam0/rgb" / fmt.frame_name(i, "png"), rgb0),
-                pool.submit(fmt.write_png, out / "cam0/depth" / fmt.frame_name(i, "png"), depth_q),
-                pool.submit(fmt.write_png, out / "cam0/instance" / fmt.frame_name(i, "png"), inst),
-            ]
-            if stereo:
-                jobs.append(pool.submit(fmt.write_png, out / "cam1/rgb" / fmt.frame_name(i, "png"), rgb1))
-            if prev is not None and flow:
-                _write_flow(pool, jobs, out, i - 1, prev, depth_m, T_wc0, body_T, K)
-            ids, counts = np.unique(inst[inst > 0], return_counts=True)
-            pix = dict(zip(ids.tolist(), counts.tolist(), strict=True))
-            seen.update(k for k, c in pix.items() if c > 0)
-            for tg in world.targets:
-                T, v = snap.targets[tg.id][0][i], snap.targets[tg.id][1][i]
-                q = rot_to_quat(T[:3, :3])
-                speed = float(np.linalg.norm(v))
-                obj_rows.append(
-                    [
-                        i,
-                        int(t_ns[i]),
-                        tg.id,
-                        tg.class_id,
-                        *_fmt(T[:3, 3]),
-                        *_fmt([q[1], q[2], q[3], q[0]]),
-                        *_fmt(v),
-                        int(speed > MOVING_SPEED_MPS),
-                        pix.get(tg.id, 0),
-                    ]
-                )
-            annotations += coco_annotations(inst, i, class_of, len(annotations) + 1)
-            cam_T.append(T_wc0)
-            body_T_list.append(T_wb)
-            prev = (depth_m, depth_f, body, T_wc0, body_T)
+            targets = {tg.id: (snap.targets[tg.id][0][i], snap.targets[tg.id][1][i]) for tg in world.targets}
+            writer.frame(int(world.t_ns[i]), snap.T_world_body[i], body_T, rgb0, rgb1, geom, depth_f, targets)
             bar(i + 1)
-            if len(jobs) > 64:  # surface write errors early and keep the queue short
-                for j in [j for j in jobs if j.done()]:
-                    j.result()
-                jobs = [j for j in jobs if not j.done()]
-        for j in jobs:
-            j.result()
+        # IMU from the first frame to the last, at a whole multiple of the frame rate
+        ratio = int(round(cfg.imu.hz / cfg.camera.hz))
+        k = np.arange((n - 1) * ratio + 1)
+        imu_ns = np.rint(k * (1e9 / cfg.imu.hz)).astype(np.int64) + int(world.t_ns[0])
+        gyro, acc, bg, ba = imu_measurements(world.agent, imu_ns / 1e9, cfg.imu, np.random.default_rng([seed, 2]))
+        writer.finish(seed, imu_ns, gyro, acc, bg, ba)
     finally:
         renderer.close()
         labeller.close()
-        pool.shutdown(wait=True)
-    _write_tables(out, world, t_ns, np.array(cam_T), np.array(body_T_list), obj_rows, annotations, seed, modalities)
+        writer.close()
     now = time.perf_counter()
-    return Summary(out, n, len(world.targets), len(seen), now - t_start, now - t_loop)
+    return Summary(out, n, len(world.targets), len(writer.seen), now - t_start, now - t_loop)
+
+
+class SequenceWriter:
+    """Writes a sequence frame by frame (sim.format layout): images, depth, instances, GT flow of
+    the previous frame (it needs this frame's depth and poses), objects, COCO; ``finish`` writes
+    the tables, the IMU and meta.json. Used by `bfm generate` and by the Gymnasium environment's
+    recorder (``record=``), so both write the same bytes for the same frames."""
+
+    def __init__(self, out: Path, world: World, comp, modalities: str = "full", extra_meta: dict | None = None):
+        self.out, self.world, self.comp, self.modalities = Path(out), world, comp, modalities
+        self.stereo = "cam1/rgb" in fmt.MODALITY_SETS[modalities]
+        self.flow = "cam0/flow" in fmt.MODALITY_SETS[modalities]
+        self.extra_meta = extra_meta or {}
+        self.class_of = {tg.id: tg.class_id for tg in world.targets}
+        self.t_ns: list[int] = []
+        self.cam_T, self.body_T, self.obj_rows, self.annotations = [], [], [], []
+        self.seen: set[int] = set()
+        self.pool = ThreadPoolExecutor(max_workers=2)
+        self.jobs = []
+        self.prev = None
+
+    def frame(self, t_ns: int, T_wb, body_T, rgb0, rgb1, geom, depth_f, targets: dict) -> tuple:
+        """Write the next frame. targets: {id: (T_world_target 4x4, velocity (3,) m/s)}. Returns
+        (instance image uint16, GT flow of the previous frame to this one or None)."""
+        out, comp, rig, pool = self.out, self.comp, self.world.rig, self.pool
+        i = len(self.t_ns)
+        ds = fmt.DEPTH_SCALE_M
+        T_wc0 = T_wb @ rig.T_body_cam0
+        body = np.where(geom >= 0, comp.model.geom_bodyid[np.maximum(geom, 0)], -1)
+        inst = np.where(geom >= 0, comp.geom_instance[np.maximum(geom, 0)], 0).astype(np.uint16)
+        depth_q = fmt.encode_depth(depth_f, rig.max_range_m, ds)
+        depth_m = fmt.decode_depth(depth_q, ds)
+        self.jobs += [
+            pool.submit(fmt.write_png, out / "cam0/rgb" / fmt.frame_name(i, "png"), rgb0),
+            pool.submit(fmt.write_png, out / "cam0/depth" / fmt.frame_name(i, "png"), depth_q),
+            pool.submit(fmt.write_png, out / "cam0/instance" / fmt.frame_name(i, "png"), inst),
+        ]
+        if self.stereo:
+            self.jobs.append(pool.submit(fmt.write_png, out / "cam1/rgb" / fmt.frame_name(i, "png"), rgb1))
+        flow_prev = None
+        if self.prev is not None and self.flow:
+            flow_prev = self._write_flow(i - 1, depth_m, T_wc0, body_T)
+        ids, counts = np.unique(inst[inst > 0], return_counts=True)
+        pix = dict(zip(ids.tolist(), counts.tolist(), strict=True))
+        self.seen.update(k for k, c in pix.items() if c > 0)
+        for tg in self.world.targets:
+            T, v = targets[tg.id]
+            q = rot_to_quat(T[:3, :3])
+            speed = float(np.linalg.norm(v))
+            self.obj_rows.append(
+                [
+                    i,
+                    int(t_ns),
+                    tg.id,
+                    tg.class_id,
+                    *_fmt(T[:3, 3]),
+                    *_fmt([q[1], q[2], q[3], q[0]]),
+                    *_fmt(v),
+                    int(speed > MOVING_SPEED_MPS),
+                    pix.get(tg.id, 0),
+                ]
+            )
+        self.annotations += coco_annotations(inst, i, self.class_of, len(self.annotations) + 1)
+        self.t_ns.append(int(t_ns))
+        self.cam_T.append(T_wc0)
+        self.body_T.append(T_wb)
+        self.prev = (depth_m, depth_f, body, T_wc0, body_T)
+        if len(self.jobs) > 64:  # surface write errors early and keep the queue short
+            for j in [j for j in self.jobs if j.done()]:
+                j.result()
+            self.jobs = [j for j in self.jobs if not j.done()]
+        return inst, flow_prev
+
+    def _write_flow(self, i: int, depth_t1_m, T_wc_t1, body_T_t1) -> np.ndarray:
+        depth_m, depth_f, body, T_wc, body_T = self.prev
+        flow, valid = optical_flow(
+            depth_m, body, self.world.rig.K, T_wc, T_wc_t1, body_T, body_T_t1, depth_t1_m, depth_f
+        )
+        out = self.out
+        self.jobs.append(self.pool.submit(fmt.write_flo, out / "cam0/flow" / fmt.frame_name(i, "flo"), flow))
+        self.jobs.append(
+            self.pool.submit(fmt.write_png, out / "cam0/flow_valid" / fmt.frame_name(i, "png"), valid.astype(np.uint8))
+        )
+        return flow
+
+    def finish(self, seed: int, imu_ns, gyro, accel, gyro_bias, accel_bias) -> None:
+        """Wait for the frame files, then write frames.csv, gt/, imu.csv, COCO and meta.json."""
+        for j in self.jobs:
+            j.result()
+        self.jobs = []
+        _write_tables(
+            self.out,
+            self.world,
+            np.array(self.t_ns, np.int64),
+            np.array(self.cam_T),
+            np.array(self.body_T),
+            self.obj_rows,
+            self.annotations,
+            seed,
+            self.modalities,
+            (imu_ns, gyro, accel, gyro_bias, accel_bias),
+            self.extra_meta,
+        )
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True)
 
 
 def _fmt(x) -> list[str]:
     return [f"{float(v):.9f}" for v in x]
 
 
-def _write_flow(pool, jobs, out: Path, i: int, prev, depth_t1_m, T_wc_t1, body_T_t1, K) -> None:
-    depth_m, depth_f, body, T_wc, body_T = prev
-    flow, valid = optical_flow(depth_m, body, K, T_wc, T_wc_t1, body_T, body_T_t1, depth_t1_m, depth_f)
-    jobs.append(pool.submit(fmt.write_flo, out / "cam0/flow" / fmt.frame_name(i, "flo"), flow))
-    jobs.append(pool.submit(fmt.write_png, out / "cam0/flow_valid" / fmt.frame_name(i, "png"), valid.astype(np.uint8)))
-
-
 def _write_tables(
-    out: Path, world: World, t_ns, cam_T, body_T, obj_rows, annotations, seed: int, modalities: str
+    out: Path, world: World, t_ns, cam_T, body_T, obj_rows, annotations, seed: int, modalities: str, imu, extra_meta
 ) -> None:
     cfg = world.scenario
     rig = world.rig
@@ -205,12 +254,7 @@ def _write_tables(
     fmt.write_tum(out / "gt/cam0.tum", t_ns, cam_T)
     fmt.write_tum(out / "gt/body.tum", t_ns, body_T)
     fmt.write_csv(out / "gt/objects.csv", fmt.OBJECTS_COLUMNS, obj_rows)
-    # IMU from the first frame to the last, at a whole multiple of the frame rate
-    ratio = int(round(cfg.imu.hz / cfg.camera.hz))
-    k = np.arange((cfg.frames - 1) * ratio + 1)
-    imu_ns = np.rint(k * (1e9 / cfg.imu.hz)).astype(np.int64) + int(t_ns[0])
-    rng = np.random.default_rng([seed, 2])
-    gyro, acc, bg, ba = imu_measurements(world.agent, imu_ns / 1e9, cfg.imu, rng)
+    imu_ns, gyro, acc, bg, ba = imu
     fmt.write_csv(
         out / "imu.csv",
         fmt.IMU_COLUMNS,
@@ -228,23 +272,31 @@ def _write_tables(
         "info": {"description": f"bfm sequence, scenario {cfg.name}-v{cfg.version}, seed {seed}"},
         "images": [
             {"id": i, "file_name": f"cam0/rgb/{fmt.frame_name(i, 'png')}", "width": rig.width, "height": rig.height}
-            for i in range(cfg.frames)
+            for i in range(len(t_ns))
         ],
         "categories": [{"id": k, "name": v, "supercategory": "combat unit"} for k, v in fmt.CLASSES.items()],
         "annotations": annotations,
     }
     (out / "annotations").mkdir(parents=True, exist_ok=True)
     (out / "annotations/coco.json").write_text(fmt.dumps_json(coco))
+    meta = sequence_meta(world, seed, modalities, len(t_ns), extra_meta)
+    (out / "meta.json").write_text(fmt.dumps_json(meta))
+
+
+def sequence_meta(world: World, seed: int, modalities: str, frames: int, extra_meta: dict | None = None) -> dict:
+    """The content of meta.json for a sequence of ``frames`` frames of ``world``."""
+    cfg = world.scenario
+    rig = world.rig
     from sim.render import import_mujoco
 
     mujoco = import_mujoco()
 
-    meta = {
+    return {
         "schema_version": fmt.SCHEMA_VERSION,
         "generator": {"name": "bfm", "mujoco": mujoco.__version__},
         "scenario": cfg.to_dict(),
         "seed": seed,
-        "frames": cfg.frames,
+        "frames": frames,
         "modalities": list(fmt.MODALITY_SETS[modalities]),
         "image_size": [rig.width, rig.height],
         "camera_hz": cfg.camera.hz,
@@ -280,8 +332,8 @@ def _write_tables(
         ],
         "lighting": world.lighting["name"],
         "haze": world.haze,
+        **(extra_meta or {}),
     }
-    (out / "meta.json").write_text(fmt.dumps_json(meta))
 
 
 def _progress(n: int, enabled: bool):

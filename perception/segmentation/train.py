@@ -112,9 +112,12 @@ def train(
     if resume and cfg_path.exists():
         old = json.loads(cfg_path.read_text())
         now = json.loads(json.dumps(asdict(cfg)))  # tuples as JSON lists, like the saved file
-        diff = [k for k in old if k not in ("steps",) and old[k] != now.get(k)]
+        # steps may grow; threads only share the machine differently
+        diff = [k for k in old if k not in ("steps", "threads") and old[k] != now.get(k)]
         if diff:
-            raise ValueError(f"{cfg_path}: --resume with other settings ({', '.join(diff)}); only --steps may change")
+            raise ValueError(
+                f"{cfg_path}: --resume with other settings ({', '.join(diff)}); only --steps and --threads may change"
+            )
     cfg_path.write_text(json.dumps(asdict(cfg), indent=1, sort_keys=True) + "\n")
     torch.manual_seed(cfg.seed)
     model = build_model(get_preset(cfg.preset)).to(device)

@@ -30,12 +30,31 @@ def preint_params(noise: dict):
 
 
 class ImuStream:
-    """The IMU samples of a sequence (t_ns, gyro, accel), cut into frame intervals."""
+    """The IMU samples of a sequence (t_ns, gyro, accel), cut into frame intervals. Online, samples
+    are appended as they arrive (``extend``) and the ones no interval needs any more are dropped
+    (``drop_before``), so the stream stays bounded over any run length."""
 
     def __init__(self, imu: dict[str, np.ndarray]):
-        self.t = imu["t_ns"]
-        self.w = np.column_stack([imu["wx"], imu["wy"], imu["wz"]])
-        self.a = np.column_stack([imu["ax"], imu["ay"], imu["az"]])
+        self.t = np.asarray(imu["t_ns"], np.int64)
+        self.w = np.column_stack([imu["wx"], imu["wy"], imu["wz"]]).reshape(-1, 3)
+        self.a = np.column_stack([imu["ax"], imu["ay"], imu["az"]]).reshape(-1, 3)
+
+    def extend(self, t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> None:
+        t_ns = np.asarray(t_ns, np.int64).reshape(-1)
+        if len(t_ns) == 0:
+            return
+        if np.any(np.diff(t_ns) <= 0) or (len(self.t) and t_ns[0] <= self.t[-1]):
+            raise ValueError("IMU samples must come in strictly increasing time order")
+        self.t = np.concatenate([self.t, t_ns])
+        self.w = np.concatenate([self.w, np.asarray(gyro, float).reshape(-1, 3)])
+        self.a = np.concatenate([self.a, np.asarray(accel, float).reshape(-1, 3)])
+
+    def drop_before(self, t_ns: int, keep: int = 256) -> None:
+        """Forget samples before the last one at or before t_ns (amortised: only once more than
+        ``keep`` samples are droppable, so an offline stream is not copied every frame)."""
+        i = max(int(np.searchsorted(self.t, t_ns, side="right")) - 1, 0)
+        if i > keep:
+            self.t, self.w, self.a = self.t[i:], self.w[i:], self.a[i:]
 
     def preintegrate(self, params, t0_ns: int, t1_ns: int, bias=None):
         """PreintegratedImuMeasurements over [t0, t1): each sample holds until the next one."""

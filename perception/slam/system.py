@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perception.priors import FilePriors, GTPriors, PriorsSource
+from perception.priors import FilePriors, FramePriors, GTPriors, PriorsSource
 from perception.slam import frontend as fe
 from perception.slam.backend import WindowFrame, WindowSmoother
 from perception.slam.imu import ImuStream, gravity_alignment, init_gravity_velocity, predict, preint_params
@@ -74,15 +74,33 @@ class SlamConfig:
         return self
 
 
+@dataclass
+class FrameEstimate:
+    """What SLAM knows after frame k: the camera pose T_world_cam0, whether visual tracking was
+    lost (the IMU or constant velocity carried the pose), and the targets seen in the frame
+    ({"id", "class_id", "position", "velocity", "moving"}, world frame, metres and m/s)."""
+
+    frame: int
+    t_ns: int
+    T_world_cam0: np.ndarray
+    lost: bool
+    targets: list[dict]
+
+
 class DynamicSLAM:
-    def __init__(self, seq: fmt.Sequence, priors: PriorsSource | None, cfg: SlamConfig, feed=None):
-        self.seq, self.priors, self.cfg = seq, priors, cfg.resolved()
+    """The SLAM state. Offline: ``DynamicSLAM(seq.meta, cfg, imu=seq.imu()).run(seq, priors)``.
+    Online (frame by frame, e.g. in the closed loop): ``add_imu`` the samples as they arrive,
+    then ``step(left, right, t_ns, priors, flow_prev)`` per frame; ``write`` the run output."""
+
+    def __init__(self, meta: fmt.Meta, cfg: SlamConfig, feed=None, imu: dict[str, np.ndarray] | None = None):
+        self.meta, self.cfg = meta, cfg.resolved()
         self.feed = feed  # perception.feed.FeedServer: one JSON line per frame to subscribers
-        self.K = seq.meta.K
-        self.stereo = SGMStereo(self.K[0, 0], seq.meta.baseline_m)
+        self.K = meta.K
+        self.stereo = SGMStereo(self.K[0, 0], meta.baseline_m)
         self.orb = cv2.ORB_create(nfeatures=self.cfg.orb_features)
-        self.T_cam_body = inv_T(seq.meta.T_body_cam0)
+        self.T_cam_body = inv_T(meta.T_body_cam0)
         self.X: list[np.ndarray] = []  # T_world_cam0 per frame
+        self.t_ns: list[int] = []
         self.lost: list[int] = []
         self.timing = defaultdict(list)
         self.tracker = Tracker()
@@ -90,16 +108,18 @@ class DynamicSLAM:
         self.map_pts: list[np.ndarray] = []
         self.imu_on = self.cfg.imu != "off"
         if self.imu_on:
-            self.imu = ImuStream(seq.imu())
-            self.params = preint_params(seq.meta.raw.get("imu_noise", {}))
+            self.imu = ImuStream(imu if imu is not None else {c: np.zeros(0) for c in fmt.IMU_COLUMNS})
+            self.params = preint_params(meta.raw.get("imu_noise", {}))
         self.imu_ready = False
         self.v = np.zeros(3)
         self.pims: list = []
         self.init_start = 0
         self.assoc: dict[int, dict] = {}  # frame -> {tag: Track} of the last two frames
         self.next_landmark = 0
-        self.window = WindowSmoother(self.K, seq.meta.baseline_m, cfg.window) if cfg.backend == "window" else None
+        self.window = WindowSmoother(self.K, meta.baseline_m, cfg.window) if cfg.backend == "window" else None
         self.moving: dict[int, list[bool]] = defaultdict(list)  # track id -> recent moving tests
+        self._prev: dict | None = None
+        self._seconds = 0.0
 
     # ------------------------------------------------------------------ helpers
     def _tic(self):
@@ -124,63 +144,113 @@ class DynamicSLAM:
         self.map_pts = [P @ A[:3, :3].T for P in self.map_pts]
 
     # ------------------------------------------------------------------ the loop
-    def run(self, progress: bool = True) -> dict:
-        seq, cfg = self.seq, self.cfg
-        prev = None
+    def run(self, seq: fmt.Sequence, priors: PriorsSource | None, progress: bool = True) -> dict:
+        """Every frame of a sequence in order; returns {"frames", "lost", "seconds", "fps"}."""
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=seq.n, unit="frame", desc=f"slam {cfg.mode}", file=sys.stderr)
-        t_all = self._tic()
+            bar = tqdm(total=seq.n, unit="frame", desc=f"slam {self.cfg.mode}", file=sys.stderr)
         for k in range(seq.n):
             t0 = self._tic()
-            left = seq.rgb(k)
-            right = seq.rgb(k, 1)
-            pri = self.priors.get(k) if self.priors is not None else None
+            left, right = seq.rgb(k), seq.rgb(k, 1)
+            pri = priors.get(k) if priors is not None else None
             self._toc("read", t0)
-            t = self._tic()
-            depth = pri.depth_m if pri is not None and pri.depth_m is not None else self.stereo(left, right)
-            self._toc("stereo", t)
-            labels = pri.instance if (pri is not None and cfg.use_masks) else None
-            t = self._tic()
-            feats = fe.extract(left, depth, labels, self.orb)
-            feats.track = np.arange(self.next_landmark, self.next_landmark + len(feats.uv))  # new until matched
-            self.next_landmark += len(feats.uv)
-            self._toc("features", t)
-            t = self._tic()
-            if k == 0:
-                X = np.eye(4)
-            else:
-                X = self._track(k, prev, feats)
-            self.X.append(X)
-            self._toc("pose", t)
-            if self.window is not None:
-                t = self._tic()
-                self._smooth(k, feats)
-                self._toc("backend", t)
-            if self.imu_on and k > 0:
-                self._imu_update(k)
-            t = self._tic()
-            if labels is not None and pri is not None:
-                self._objects(k, pri, labels, depth, prev)
-            self._toc("objects", t)
-            prev = {
-                "feats": feats,
-                "depth": depth,
-                "labels": labels,
-                "flow": pri.flow if pri is not None else None,
-                "dets": pri.detections if pri is not None else [],
-            }
-            self._toc("total", t0)
-            if self.feed is not None:
-                self._publish(k)
+            self.step(left, right, int(seq.t_ns[k]), pri)
             if bar is not None:
                 bar.update(1)
         if bar is not None:
             bar.close()
-        secs = time.perf_counter() - t_all
-        return {"frames": seq.n, "lost": self.lost, "seconds": secs, "fps": seq.n / max(secs, 1e-9)}
+        return self.result()
+
+    def result(self) -> dict:
+        n = len(self.X)
+        return {"frames": n, "lost": self.lost, "seconds": self._seconds, "fps": n / max(self._seconds, 1e-9)}
+
+    def add_imu(self, t_ns, gyro, accel) -> None:
+        """Append IMU samples (int64 ns, rad/s, m/s^2; rows in time order) for the frames to come."""
+        if self.imu_on:
+            self.imu.extend(np.asarray(t_ns, np.int64), np.asarray(gyro, float), np.asarray(accel, float))
+
+    def step(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        t_ns: int,
+        pri: FramePriors | None,
+        flow_prev: np.ndarray | None = None,
+    ) -> FrameEstimate:
+        """Process the next frame. pri: its priors (instance masks, detections, optionally depth);
+        flow_prev: the flow from the previous frame to this one where the caller only learns it
+        now (online); offline it is the previous frame's ``pri.flow``."""
+        cfg = self.cfg
+        k = len(self.X)
+        if self.t_ns and t_ns <= self.t_ns[-1]:
+            raise ValueError(f"frame {k}: t_ns {t_ns} is not after the previous frame's {self.t_ns[-1]}")
+        self.t_ns.append(int(t_ns))
+        prev = self._prev
+        if prev is not None and flow_prev is not None:
+            prev["flow"] = flow_prev
+        t0 = self._tic()
+        t = self._tic()
+        depth = pri.depth_m if pri is not None and pri.depth_m is not None else self.stereo(left, right)
+        self._toc("stereo", t)
+        labels = pri.instance if (pri is not None and cfg.use_masks) else None
+        t = self._tic()
+        feats = fe.extract(left, depth, labels, self.orb)
+        feats.track = np.arange(self.next_landmark, self.next_landmark + len(feats.uv))  # new until matched
+        self.next_landmark += len(feats.uv)
+        self._toc("features", t)
+        t = self._tic()
+        X = np.eye(4) if k == 0 else self._track(k, prev, feats)
+        self.X.append(X)
+        self._toc("pose", t)
+        if self.window is not None:
+            t = self._tic()
+            self._smooth(k, feats)
+            self._toc("backend", t)
+        if self.imu_on and k > 0:
+            self._imu_update(k)
+        t = self._tic()
+        if labels is not None and pri is not None:
+            self._objects(k, pri, labels, depth, prev)
+        self._toc("objects", t)
+        self._prev = {
+            "feats": feats,
+            "depth": depth,
+            "labels": labels,
+            "flow": pri.flow if pri is not None else None,
+            "dets": pri.detections if pri is not None else [],
+        }
+        if self.imu_on:
+            self.imu.drop_before(self.t_ns[-1])  # the window of samples stays bounded online
+        self._toc("total", t0)
+        self._seconds += time.perf_counter() - t0
+        est = self.estimate(k)
+        if self.feed is not None:
+            self._publish(est)
+        return est
+
+    def estimate(self, k: int) -> FrameEstimate:
+        targets = [
+            {
+                "id": int(r[2]),
+                "class_id": int(self.tracker.tracks[r[2]].class_id),
+                "position": [float(x) for x in r[4:7]],
+                "velocity": [float(x) for x in r[7:10]],
+                "moving": bool(r[10]),
+            }
+            for r in self._rows_of(k)
+        ]
+        return FrameEstimate(k, self.t_ns[k], self.X[k], k in self.lost, targets)
+
+    def _rows_of(self, k: int) -> list[list]:
+        out = []
+        for r in reversed(self.rows):  # rows are appended in frame order
+            if r[0] != k:
+                break
+            out.append(r)
+        return out[::-1]
 
     def _track(self, k: int, prev: dict, feats: fe.Features) -> np.ndarray:
         cfg = self.cfg
@@ -209,21 +279,10 @@ class DynamicSLAM:
             self.map_pts.append(P[inl] @ X_prev[:3, :3].T + X_prev[:3, 3])
         return X
 
-    def _publish(self, k: int) -> None:
+    def _publish(self, est: FrameEstimate) -> None:
         from perception.feed import frame_message
 
-        rows = [r for r in self.rows if r[0] == k]
-        targets = [
-            {
-                "id": int(r[2]),
-                "class_id": int(r[3]),
-                "position": [float(x) for x in r[4:7]],
-                "velocity": [float(x) for x in r[7:10]],
-                "moving": bool(r[10]),
-            }
-            for r in rows
-        ]
-        self.feed.publish(frame_message(k, int(self.seq.t_ns[k]), self.X[k], targets))
+        self.feed.publish(frame_message(est.frame, est.t_ns, est.T_world_cam0, est.targets))
 
     def _smooth(self, k: int, feats: fe.Features) -> None:
         """Add frame k to the sliding window, optimise, take the refined poses."""
@@ -255,13 +314,13 @@ class DynamicSLAM:
     def _preintegrated(self, k: int):
         """The IMU preintegrated over frames k-1 -> k (computed once per interval)."""
         if getattr(self, "_pim_k", None) != k:
-            self._pim = self.imu.preintegrate(self.params, int(self.seq.t_ns[k - 1]), int(self.seq.t_ns[k]))
+            self._pim = self.imu.preintegrate(self.params, self.t_ns[k - 1], self.t_ns[k])
             self._pim_k = k
         return self._pim
 
     def _imu_update(self, k: int) -> None:
         cfg = self.cfg
-        t0, t1 = int(self.seq.t_ns[k - 1]), int(self.seq.t_ns[k])
+        t0, t1 = self.t_ns[k - 1], self.t_ns[k]
         pim = self._preintegrated(k)
         if not self.imu_ready:
             self.pims.append(pim)  # interval i of the window is frames init_start + i -> + i + 1
@@ -309,7 +368,7 @@ class DynamicSLAM:
                     self.X[-1],
                     cfg.moving_threshold_m,
                     cfg.moving_share,
-                    baseline_m=self.seq.meta.baseline_m,
+                    baseline_m=self.meta.baseline_m,
                 )
                 if m is not None:
                     self.moving[track.id].append(bool(m))
@@ -317,7 +376,7 @@ class DynamicSLAM:
         cls = {int(d["id"]): int(d["class_id"]) for d in pri.detections}
         assoc = self.tracker.associate(k, masks, prev["flow"] if prev is not None else None)
         self.assoc = {k: assoc, k - 1: self.assoc.get(k - 1, {})}
-        t_s = (int(self.seq.t_ns[k]) - int(self.seq.t_ns[0])) * 1e-9
+        t_s = (self.t_ns[k] - self.t_ns[0]) * 1e-9
         for tag, track in assoc.items():
             track.votes[cls[tag]] += 1
             c = centroid(masks[tag], depth, self.K, self.X[-1], track.class_id)
@@ -325,20 +384,18 @@ class DynamicSLAM:
                 continue
             tests = self.moving.get(track.id, [])
             moving = int(sum(tests[-3:]) * 2 > len(tests[-3:])) if tests else 0
-            sigma = position_sigma_m(
-                float(np.linalg.norm(c - self.X[-1][:3, 3])), self.K[0, 0], self.seq.meta.baseline_m
-            )
+            sigma = position_sigma_m(float(np.linalg.norm(c - self.X[-1][:3, 3])), self.K[0, 0], self.meta.baseline_m)
             if track.filter is None:
                 track.filter = CVFilter(c, sigma)
             track.filter.update(t_s, c, sigma, bool(moving) if tests else None)
             p, v = track.filter.position, track.filter.velocity
-            self.rows.append([k, int(self.seq.t_ns[k]), track.id, track.class_id, *p, *v, moving])
+            self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving])
 
     # ------------------------------------------------------------------ output
     def write(self, out: str | Path, result: dict, extra: dict) -> None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        fmt.write_tum(out / "trajectory.tum", self.seq.t_ns, np.array(self.X))
+        fmt.write_tum(out / "trajectory.tum", np.array(self.t_ns, np.int64), np.array(self.X))
         rows = []
         for r in self.rows:  # class by vote over the whole track
             r = list(r)
@@ -410,9 +467,9 @@ def run_slam(
             server = FeedServer(feed)
         except OSError as e:  # the feed is an extra: SLAM goes on without it
             print(f"bfm slam: warning: {e}; running without the live feed", file=sys.stderr)
-    slam = DynamicSLAM(seq, src, cfg, server)
+    slam = DynamicSLAM(seq.meta, cfg, server, imu=seq.imu() if cfg.imu != "off" else None)
     try:
-        r = slam.run(progress)
+        r = slam.run(seq, src, progress)
     finally:
         if src is not None:
             src.close()

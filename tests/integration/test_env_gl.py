@@ -64,3 +64,33 @@ def test_imu_and_info_follow_the_motion():
     assert abs(travelled - 10.0 * 0.6) < 0.3
     assert set(info["targets"]) == {1, 2, 3, 4, 5, 6}
     env.close()
+
+
+def test_recording_is_a_sequence_with_the_imu_the_agent_received(tmp_path):
+    from sim import format as fmt
+
+    env = make(max_steps=5, record=str(tmp_path / "ep"))
+    obs, info = env.reset(seed=2)
+    assert obs["imu"][-1, 0] == 0.0 and np.all(obs["imu"][:, 0] <= 0.0)  # the period before t = 0
+    assert info["gt_flow_prev"] is None and info["instance"].dtype == np.uint16
+    lefts, imus = [obs["left"]], []
+    done = False
+    while not done:
+        obs, _, term, trunc, info = env.step(np.array([0.6, 0.2], np.float32))
+        lefts.append(obs["left"])
+        imus.append(obs["imu"])
+        assert info["gt_flow_prev"].shape == (120, 160, 2)
+        done = term or trunc
+    with pytest.raises(RuntimeError, match="one episode"):
+        env.reset(seed=3)
+    env.close()
+    seq = fmt.Sequence(tmp_path / "ep")
+    assert seq.n == 6 and list(seq.t_ns) == [k * 100_000_000 for k in range(6)]
+    for k in (0, 5):
+        np.testing.assert_array_equal(seq.rgb(k), lefts[k])
+    imu = seq.imu()
+    assert imu["t_ns"][0] == 0 and np.all(np.diff(imu["t_ns"]) == 5_000_000) and len(imu["t_ns"]) == 101
+    got = np.column_stack([imu["wx"], imu["wy"], imu["wz"], imu["ax"], imu["ay"], imu["az"]])[1:]
+    np.testing.assert_allclose(got, np.concatenate(imus)[:, 1:], rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(seq.flow(4), info["gt_flow_prev"])  # the GT flow info gave online, 4 -> 5
+    np.testing.assert_array_equal(seq.instance(5), info["instance"])

@@ -104,7 +104,7 @@ def test_live_feed_while_slam_runs(seq_dir, tmp_path):
 
     t = threading.Thread(target=reader)
     t.start()
-    DynamicSLAM(seq, GTPriors(seq), SlamConfig(), srv).run(progress=False)
+    DynamicSLAM(seq.meta, SlamConfig(), srv, imu=seq.imu()).run(seq, GTPriors(seq), progress=False)
     t.join(20)
     srv.close()
     assert [m["frame"] for m in lines] == list(range(seq.n))

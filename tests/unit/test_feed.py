@@ -73,10 +73,10 @@ def test_slam_goes_on_when_the_feed_port_is_taken(monkeypatch, capsys, tmp_path)
     calls = {}
 
     class FakeSlam:
-        def __init__(self, seq, src, cfg, feed):
+        def __init__(self, meta, cfg, feed=None, imu=None):
             calls["feed"] = feed
 
-        def run(self, progress):
+        def run(self, seq, src, progress):
             return {"frames": 0, "lost": [], "seconds": 1.0, "fps": 0.0}
 
         def write(self, out, r, extra):
@@ -84,6 +84,7 @@ def test_slam_goes_on_when_the_feed_port_is_taken(monkeypatch, capsys, tmp_path)
 
     class FakeSeq:
         modalities = ("cam1/rgb",)
+        meta = None
 
         def __init__(self, d):
             pass

@@ -1,0 +1,90 @@
+"""`bfm run`: the closed loop writes a run and the sequence it lived through; eval scores it;
+online SLAM equals offline SLAM on the recording; same seed, same bytes (offscreen GL)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from sim import format as fmt
+from sim.cli import main
+
+pytestmark = pytest.mark.gl
+
+
+def digest(folder):
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def patrol(tmp_path_factory):
+    out = tmp_path_factory.mktemp("loop") / "run"
+    argv = ["run", "--scenario", "default", "--policy", "patrol", "--priors", "gt", "--steps", "12"]
+    assert main([*argv, "--size", "320x240", "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_run_writes_the_run_output_and_the_sequence(patrol):
+    for name in ("trajectory.tum", "targets.csv", "map.ply", "run.json"):
+        assert (patrol / name).is_file()
+    seq = fmt.Sequence(patrol / "sequence")
+    assert seq.n == 13 and "cam0/flow" in seq.modalities
+    r = json.loads((patrol / "run.json").read_text())
+    ep = r["closed_loop"]
+    assert ep["policy"] == "patrol" and ep["steps"] == 12 and ep["truncated"] and not ep["terminated"]
+    assert r["frames"] == 13 and r["sequence"] == str(patrol / "sequence")
+    # the agent drove: about the scenario's 7 m/s for 1.2 s along its route
+    T = seq.T_world_cam0
+    assert 5.0 < np.linalg.norm(T[-1, :3, 3] - T[0, :3, 3]) < 11.0
+
+
+def test_eval_scores_the_closed_loop_run(patrol, tmp_path, capsys):
+    assert (
+        main(["eval", "--seq", str(patrol / "sequence"), "--run", str(patrol), "--json", str(tmp_path / "e.json")]) == 0
+    )
+    e = json.loads((tmp_path / "e.json").read_text())
+    assert e["agent"]["ate_rmse_m"] < 0.1 and e["agent"]["frames_lost"] == 0
+
+
+def test_online_slam_equals_offline_slam_on_the_recording(patrol, tmp_path):
+    assert main(["slam", "--seq", str(patrol / "sequence"), "--out", str(tmp_path / "off"), "--quiet"]) == 0
+    on = fmt.read_tum(patrol / "trajectory.tum")
+    off = fmt.read_tum(tmp_path / "off/trajectory.tum")
+    np.testing.assert_array_equal(on[0], off[0])
+    np.testing.assert_allclose(on[1], off[1], atol=1e-6)
+
+
+def test_same_seed_same_sequence_bytes(patrol, tmp_path):
+    argv = ["run", "--scenario", "default", "--policy", "patrol", "--priors", "gt", "--steps", "12"]
+    assert main([*argv, "--size", "320x240", "--out", str(tmp_path / "again"), "--quiet"]) == 0
+    assert digest(tmp_path / "again/sequence") == digest(patrol / "sequence")
+
+
+def test_track_with_learned_priors_runs(tmp_path):
+    out = tmp_path / "track"
+    argv = ["run", "--scenario", "default", "--policy", "track", "--steps", "3", "--size", "320x240"]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 0
+    r = json.loads((out / "run.json").read_text())
+    assert r["priors"] == "learned" and "priors_segmentation" in r["closed_loop"]["perception_ms_per_frame"]
+
+
+def test_bad_requests_are_refused_and_nothing_is_lost(tmp_path, capsys):
+    argv = ["run", "--scenario", "default", "--priors", "gt", "--steps", "2", "--size", "160x120"]
+    assert main([*argv, "--policy", "waypoints", "--out", str(tmp_path / "w")]) == 2
+    assert "--waypoints" in capsys.readouterr().err
+    keep = tmp_path / "busy"
+    keep.mkdir()
+    (keep / "notes.txt").write_text("mine")
+    assert main([*argv, "--policy", "patrol", "--out", str(keep)]) == 2
+    assert "already holds" in capsys.readouterr().err and (keep / "notes.txt").read_text() == "mine"
+    assert main([*argv, "--policy", "patrol", "--out", str(keep), "--overwrite"]) == 2
+    assert "not part of a closed-loop run" in capsys.readouterr().err and (keep / "notes.txt").exists()
+    assert main([*argv, "--scenario", "nope", "--policy", "patrol", "--out", str(tmp_path / "n")]) == 2
+    assert not (tmp_path / "n").exists()
