@@ -88,3 +88,60 @@ def test_bad_requests_are_refused_and_nothing_is_lost(tmp_path, capsys):
     assert "not part of a closed-loop run" in capsys.readouterr().err and (keep / "notes.txt").exists()
     assert main([*argv, "--scenario", "nope", "--policy", "patrol", "--out", str(tmp_path / "n")]) == 2
     assert not (tmp_path / "n").exists()
+
+
+def test_perception_wrapper_adds_the_estimate_to_the_observation(tmp_path):
+    import gymnasium
+
+    from perception.online import PerceptionWrapper
+
+    env = gymnasium.make("bfm/Recon-v0", scenario="default", size=(320, 240), record=str(tmp_path / "s"), max_steps=3)
+    live = PerceptionWrapper(env, priors="gt")
+    obs, info = live.reset(seed=0)
+    assert live.observation_space.contains(obs)
+    np.testing.assert_allclose(obs["pose_estimate"], np.eye(4))
+    for _ in range(3):
+        obs, *_ = live.step(np.array([0.4, 0.0], np.float32))
+        assert live.observation_space.contains(obs)
+    valid = obs["targets"][obs["targets"][:, 9] == 1]
+    assert len(valid) >= 1 and set(valid[:, 1].astype(int)) <= set(range(1, 9))
+    live.close()
+
+
+def test_run_publishes_the_live_feed(tmp_path):
+    import socket
+    import threading
+    import time
+
+    from eval.closedloop import run_closed_loop
+
+    probe = socket.socket()
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    lines = []
+
+    def subscribe():
+        for _ in range(200):  # the feed opens once the run has started
+            try:
+                s = socket.create_connection(("127.0.0.1", port), timeout=10)
+                break
+            except OSError:
+                time.sleep(0.05)
+        else:
+            return
+        buf = b""
+        while True:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+        lines.extend(json.loads(x) for x in buf.split(b"\n") if x)
+
+    t = threading.Thread(target=subscribe)
+    t.start()
+    run_closed_loop(
+        "default", "patrol", tmp_path / "r", 8, priors="gt", size=(320, 240), feed=f"127.0.0.1:{port}", progress=False
+    )
+    t.join(20)
+    assert lines and [m["frame"] for m in lines] == list(range(lines[0]["frame"], 9))
