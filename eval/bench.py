@@ -33,6 +33,7 @@ VARIANTS = {
     "full (GT priors)": ("gt", {}),
     "full (learned priors)": ("learned", {}),
     "static baseline": (None, {"mode": "static"}),
+    "tight IMU (GT priors)": ("gt", {"imu": "tight"}),
     "no IMU": ("gt", {"imu": "off"}),
     "no flow": ("gt", {"use_flow": False}),
     "no masks": ("gt", {"use_masks": False}),

@@ -346,7 +346,9 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument("--out", required=True, help="run folder")
     sl.add_argument("--priors", default="gt", help="gt (GT masks + flow), a priors name, or socket:HOST:PORT")
     sl.add_argument("--mode", choices=["full", "static"], default="full")
-    sl.add_argument("--imu", choices=["loose", "off"], default="loose", help="IMU coupling (tight: not built yet)")
+    sl.add_argument(
+        "--imu", choices=["loose", "tight", "off"], default="loose", help="IMU coupling (tight: in the window)"
+    )
     sl.add_argument(
         "--backend",
         choices=["none", "window"],
@@ -384,7 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--seg-weights", help="segmentation weights for learned priors (default: the shipped model)")
     rn.add_argument("--waypoints", help="for --policy waypoints: X,Y;X,Y;... in map metres")
     rn.add_argument("--mode", choices=["full", "static"], default="full")
-    rn.add_argument("--imu", choices=["loose", "off"], default="loose")
+    rn.add_argument("--imu", choices=["loose", "tight", "off"], default="loose")
     rn.add_argument("--size", type=_size, help="image size WxH (default: the scenario's)")
     rn.add_argument("--feed", metavar="HOST:PORT", help="publish a JSON line per frame to local subscribers")
     rn.add_argument("--overwrite", action="store_true", help="replace a run already in --out")

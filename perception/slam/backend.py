@@ -9,8 +9,13 @@ landmarks seen in at least two of its frames. Factors:
 - the window's oldest pose is held by a tight prior at its current estimate: frames leave the
   window with their estimate frozen (a fixed-lag window; the information of the frames that left
   is not yet carried as a marginal prior).
-Not built yet: the dynamic point motion e_mo and object smoothness e_o terms (CustomFactor) and
-IMU factors in the window (the tight mode).
+Tight IMU mode (``imu=True``): the variables are the body (= IMU) poses, each frame after the IMU
+is initialised also has a velocity V_k and a bias B_k, and consecutive frames are linked by a
+CombinedImuFactor over their preintegrated IMU (bias random walk included) instead of the
+front end's relative motion; the stereo factors see the camera through body_P_sensor. The oldest
+velocity and bias get priors at their estimates (velocity 0.05 m/s, bias at the sequence's
+initial bias spread when they come straight from the initialisation).
+Not built yet: the dynamic point motion e_mo and object smoothness e_o terms (CustomFactor).
 """
 
 from __future__ import annotations
@@ -27,6 +32,13 @@ class WindowFrame:
     X: np.ndarray  # T_world_cam estimate
     obs: list = field(default_factory=list)  # (landmark id, u, v, z) of static keypoints
     rel_sigma: tuple = (0.05, 0.01)  # (translation m, rotation rad) of the link to the previous frame
+    # tight mode: preintegrated IMU from the previous frame (PreintegratedCombinedMeasurements),
+    # the body's world velocity and the bias estimate (gtsam.imuBias.ConstantBias); None before
+    # the IMU is initialised
+    pim: object | None = None
+    v: np.ndarray | None = None
+    bias: object | None = None
+    fresh: bool = False  # v and bias come straight from the initialisation (loose priors)
 
 
 class WindowSmoother:
@@ -38,6 +50,9 @@ class WindowSmoother:
         pixel_sigma: float = 1.0,
         min_observations: int = 2,
         iterations: int = 8,
+        T_body_cam: np.ndarray | None = None,
+        imu: bool = False,
+        bias_sigma: tuple[float, float] = (2e-3, 0.03),
     ):
         import gtsam
 
@@ -52,6 +67,11 @@ class WindowSmoother:
         )
         self.min_obs = min_observations
         self.iterations = iterations
+        self.imu = imu
+        self.T_bc = np.eye(4) if T_body_cam is None else np.asarray(T_body_cam, float)
+        self.T_cb = np.linalg.inv(self.T_bc)
+        self.bias_sigma = bias_sigma
+        self.imu_factors = 0  # IMU factors in the last optimisation
 
     def reset(self) -> None:
         self.frames.clear()
@@ -73,17 +93,41 @@ class WindowSmoother:
         for f in frames:
             for lid, *_ in f.obs:
                 counts[lid] = counts.get(lid, 0) + 1
+        V = gtsam.symbol_shorthand.V
+        B = gtsam.symbol_shorthand.B
+        body = self.imu  # variables are body poses; camera = body @ T_body_cam
+        n_imu = 0
         for n, f in enumerate(frames):
-            values.insert(X(f.k), gtsam.Pose3(f.X))
+            Xb = f.X @ self.T_cb if body else f.X
+            values.insert(X(f.k), gtsam.Pose3(Xb))
+            if body and f.v is not None:
+                values.insert(V(f.k), np.asarray(f.v, float))
+                values.insert(B(f.k), f.bias)
+            p = frames[n - 1] if n > 0 else None
+            imu_link = body and p is not None and f.pim is not None and f.v is not None and p.v is not None
             if n == 0:
-                graph.add(gtsam.PriorFactorPose3(X(f.k), gtsam.Pose3(f.X), gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
-            else:
-                p = frames[n - 1]
+                graph.add(gtsam.PriorFactorPose3(X(f.k), gtsam.Pose3(Xb), gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
+            elif not imu_link:
                 rel = gtsam.Pose3(np.linalg.inv(p.X) @ f.X)
+                if body:
+                    rel = gtsam.Pose3(self.T_bc @ rel.matrix() @ self.T_cb)
                 st, sr = f.rel_sigma
                 graph.add(
                     gtsam.BetweenFactorPose3(
                         X(p.k), X(f.k), rel, gtsam.noiseModel.Diagonal.Sigmas(np.array([sr] * 3 + [st] * 3))
+                    )
+                )
+            if imu_link:
+                graph.add(gtsam.CombinedImuFactor(X(p.k), V(p.k), X(f.k), V(f.k), B(p.k), B(f.k), f.pim))
+                n_imu += 1
+            if body and f.v is not None and (p is None or p.v is None):  # the oldest velocity and bias
+                sv = 0.5 if f.fresh else 0.05
+                sg, sa = self.bias_sigma
+                v_noise = gtsam.noiseModel.Isotropic.Sigma(3, sv)
+                graph.add(gtsam.PriorFactorVector(V(f.k), np.asarray(f.v, float), v_noise))
+                graph.add(
+                    gtsam.PriorFactorConstantBias(
+                        B(f.k), f.bias, gtsam.noiseModel.Diagonal.Sigmas(np.array([sa] * 3 + [sg] * 3))
                     )
                 )
         landmarks = 0
@@ -95,13 +139,12 @@ class WindowSmoother:
                     P = np.array([(u - self.K[0, 2]) / self.K[0, 0] * z, (v - self.K[1, 2]) / self.K[1, 1] * z, z])
                     values.insert(L(lid), f.X[:3, :3] @ P + f.X[:3, 3])
                     landmarks += 1
-                graph.add(
-                    gtsam.GenericStereoFactor3D(
-                        gtsam.StereoPoint2(u, u - self.fb / z, v), self.noise, X(f.k), L(lid), self.cal
-                    )
-                )
+                meas = gtsam.StereoPoint2(u, u - self.fb / z, v)
+                extra = (gtsam.Pose3(self.T_bc),) if body else ()
+                graph.add(gtsam.GenericStereoFactor3D(meas, self.noise, X(f.k), L(lid), self.cal, *extra))
         if landmarks < 10:
             return {}
+        self.imu_factors = n_imu
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.iterations)
         try:
@@ -110,6 +153,11 @@ class WindowSmoother:
             return {}
         out = {}
         for f in frames:
-            f.X = result.atPose3(X(f.k)).matrix()
+            Xr = result.atPose3(X(f.k)).matrix()
+            f.X = Xr @ self.T_bc if body else Xr
+            if body and f.v is not None:
+                f.v = np.asarray(result.atVector(V(f.k)))
+                f.bias = result.atConstantBias(B(f.k))
+                f.fresh = False
             out[f.k] = f.X
         return out

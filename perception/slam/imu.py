@@ -29,6 +29,24 @@ def preint_params(noise: dict):
     return p
 
 
+def combined_params(noise: dict):
+    """PreintegrationCombinedParams for the tight mode: the white noise of ``preint_params`` plus
+    the bias random walk (the sequence's imu_noise, per sqrt(Hz))."""
+    import gtsam
+
+    p = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY_MPS2)
+    g = noise.get("gyro_noise_density_rad_s_sqrt_hz", 1.7e-4)
+    a = noise.get("accel_noise_density_m_s2_sqrt_hz", 2.0e-3)
+    bg = noise.get("gyro_bias_random_walk_rad_s2_sqrt_hz", 1.9e-5)
+    ba = noise.get("accel_bias_random_walk_m_s3_sqrt_hz", 3.0e-3)
+    p.setGyroscopeCovariance(np.eye(3) * max(g, 1e-6) ** 2)
+    p.setAccelerometerCovariance(np.eye(3) * max(a, 1e-5) ** 2)
+    p.setIntegrationCovariance(np.eye(3) * 1e-8)
+    p.setBiasOmegaCovariance(np.eye(3) * max(bg, 1e-7) ** 2)
+    p.setBiasAccCovariance(np.eye(3) * max(ba, 1e-6) ** 2)
+    return p
+
+
 class ImuStream:
     """The IMU samples of a sequence (t_ns, gyro, accel), cut into frame intervals. Online, samples
     are appended as they arrive (``extend``) and the ones no interval needs any more are dropped
@@ -57,11 +75,15 @@ class ImuStream:
             self.t, self.w, self.a = self.t[i:], self.w[i:], self.a[i:]
 
     def preintegrate(self, params, t0_ns: int, t1_ns: int, bias=None):
-        """PreintegratedImuMeasurements over [t0, t1): each sample holds until the next one."""
+        """PreintegratedImuMeasurements over [t0, t1): each sample holds until the next one
+        (PreintegratedCombinedMeasurements where ``params`` are combined_params)."""
         import gtsam
 
         bias = bias or gtsam.imuBias.ConstantBias()
-        pim = gtsam.PreintegratedImuMeasurements(params, bias)
+        if isinstance(params, gtsam.PreintegrationCombinedParams):
+            pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        else:
+            pim = gtsam.PreintegratedImuMeasurements(params, bias)
         i0 = max(int(np.searchsorted(self.t, t0_ns, side="right")) - 1, 0)
         i1 = int(np.searchsorted(self.t, t1_ns, side="left"))
         for i in range(i0, i1):

@@ -15,7 +15,8 @@ The ablations switch single parts off (``use_flow``, ``use_masks``, ``imu="off"`
 
 Run output (DESIGN.md): trajectory.tum (T_world_cam0, world = gravity-aligned once the IMU is
 initialised, origin at the first camera), targets.csv, map.ply, run.json.
-Not built yet: the tightly coupled IMU mode and the GTSAM sliding-window back end (issue 4).
+``imu="tight"`` puts the IMU into the GTSAM window instead (CombinedImuFactor between consecutive
+frames with velocity and bias states, perception/slam/backend.py); it turns the window on.
 """
 
 from __future__ import annotations
@@ -33,7 +34,14 @@ import numpy as np
 from perception.priors import FilePriors, FramePriors, GTPriors, PriorsSource
 from perception.slam import frontend as fe
 from perception.slam.backend import WindowFrame, WindowSmoother
-from perception.slam.imu import ImuStream, gravity_alignment, init_gravity_velocity, predict, preint_params
+from perception.slam.imu import (
+    ImuStream,
+    combined_params,
+    gravity_alignment,
+    init_gravity_velocity,
+    predict,
+    preint_params,
+)
 from perception.slam.objects import CVFilter, Tracker, centroid, position_sigma_m, scene_flow_moving
 from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
@@ -43,7 +51,7 @@ from sim.geometry import inv_T
 @dataclass
 class SlamConfig:
     mode: str = "full"  # full | static
-    imu: str = "loose"  # loose | off
+    imu: str = "loose"  # loose | tight (IMU factors in the window; turns the window on) | off
     use_flow: bool = True
     use_masks: bool = True
     orb_features: int = 1500
@@ -67,10 +75,12 @@ class SlamConfig:
             raise ValueError(f"mode must be full or static, got {self.mode!r}")
         if self.backend not in ("window", "none"):
             raise ValueError(f"backend must be window or none, got {self.backend!r}")
-        if self.imu not in ("loose", "off"):
-            raise ValueError(f"imu must be loose or off (the tight mode is not built yet), got {self.imu!r}")
+        if self.imu not in ("loose", "tight", "off"):
+            raise ValueError(f"imu must be loose, tight or off, got {self.imu!r}")
         if self.mode == "static":
             return SlamConfig(**{**asdict(self), "imu": "off", "use_flow": False, "use_masks": False})
+        if self.imu == "tight" and self.backend != "window":
+            return SlamConfig(**{**asdict(self), "backend": "window"})  # the IMU factors live in the window
         return self
 
 
@@ -107,16 +117,31 @@ class DynamicSLAM:
         self.rows: list[list] = []
         self.map_pts: list[np.ndarray] = []
         self.imu_on = self.cfg.imu != "off"
+        noise = meta.raw.get("imu_noise", {})
+        self.tight = self.cfg.imu == "tight"
         if self.imu_on:
             self.imu = ImuStream(imu if imu is not None else {c: np.zeros(0) for c in fmt.IMU_COLUMNS})
-            self.params = preint_params(meta.raw.get("imu_noise", {}))
+            self.params = preint_params(noise)
+        self.bias = None
+        if self.tight:
+            import gtsam
+
+            self.cparams = combined_params(noise)
+            self.bias = gtsam.imuBias.ConstantBias()
         self.imu_ready = False
         self.v = np.zeros(3)
         self.pims: list = []
         self.init_start = 0
         self.assoc: dict[int, dict] = {}  # frame -> {tag: Track} of the last two frames
         self.next_landmark = 0
-        self.window = WindowSmoother(self.K, meta.baseline_m, cfg.window) if cfg.backend == "window" else None
+        self.window = None
+        if self.cfg.backend == "window":
+            sig = (noise.get("gyro_bias_init_rad_s", 2e-3), noise.get("accel_bias_init_m_s2", 0.03))
+            self.window = WindowSmoother(
+                self.K, meta.baseline_m, self.cfg.window, T_body_cam=meta.T_body_cam0, imu=self.tight, bias_sigma=sig
+            )
+        self._window_v = False  # the window estimated this frame's velocity (tight mode)
+        self.imu_windows = 0  # window optimisations that held IMU factors
         self.moving: dict[int, list[bool]] = defaultdict(list)  # track id -> recent moving tests
         self._prev: dict | None = None
         self._seconds = 0.0
@@ -133,6 +158,8 @@ class DynamicSLAM:
         if self.window is not None:
             for f in self.window.frames:
                 f.X = A @ f.X
+                if f.v is not None:
+                    f.v = A[:3, :3] @ f.v
         for t in self.tracker.tracks.values():
             if t.filter is not None:
                 R6 = np.kron(np.eye(2), A[:3, :3])
@@ -294,9 +321,21 @@ class DynamicSLAM:
             for i, (u, v), z in zip(feats.track[sel], feats.uv[sel], feats.depth[sel], strict=True)
         ]
         lost = k in self.lost
-        self.window.add(WindowFrame(k, self.X[k].copy(), obs, (0.5, 0.05) if lost else (0.05, 0.01)))
-        for kk, Xr in self.window.optimize().items():
+        wf = WindowFrame(k, self.X[k].copy(), obs, (0.5, 0.05) if lost else (0.05, 0.01))
+        if self.tight and self.imu_ready and k > 0:
+            wf.pim = self.imu.preintegrate(self.cparams, self.t_ns[k - 1], self.t_ns[k], self.bias)
+            _, wf.v = predict(wf.pim, self.X[k - 1] @ self.T_cam_body, self.v, self.bias)
+            wf.bias = self.bias
+            prev = self.window.frames[-1] if self.window.frames else None
+            wf.fresh = prev is None or prev.v is None
+        self.window.add(wf)
+        refined = self.window.optimize()
+        for kk, Xr in refined.items():
             self.X[kk] = Xr
+        self._window_v = bool(refined) and wf.v is not None
+        self.imu_windows += int(bool(refined) and self.window.imu_factors > 0)
+        if self._window_v:
+            self.v, self.bias = wf.v, wf.bias
 
     def _predict(self, k: int):
         """(guess of T_ck_ck-1, the IMU's prediction of it or None)."""
@@ -305,7 +344,7 @@ class DynamicSLAM:
         guess = inv_T(self.X[-1]) @ self.X[-2] if len(self.X) >= 2 else np.eye(4)
         if self.imu_on and self.imu_ready:
             pim = self._preintegrated(k)
-            T_wb, _ = predict(pim, X_prev @ self.T_cam_body, self.v)
+            T_wb, _ = predict(pim, X_prev @ self.T_cam_body, self.v, self.bias)
             X_pred = T_wb @ inv_T(self.T_cam_body)
             T_pred = inv_T(X_pred) @ X_prev
             return T_pred, T_pred
@@ -314,7 +353,7 @@ class DynamicSLAM:
     def _preintegrated(self, k: int):
         """The IMU preintegrated over frames k-1 -> k (computed once per interval)."""
         if getattr(self, "_pim_k", None) != k:
-            self._pim = self.imu.preintegrate(self.params, self.t_ns[k - 1], self.t_ns[k])
+            self._pim = self.imu.preintegrate(self.params, self.t_ns[k - 1], self.t_ns[k], self.bias)
             self._pim_k = k
         return self._pim
 
@@ -338,9 +377,11 @@ class DynamicSLAM:
                     self.pims.pop(0)  # slide the initialisation window by one frame
                     self.init_start += 1
             return
+        if self._window_v:  # tight mode: the window estimated the velocity with the IMU factors
+            return
         T_wb0 = self.X[-2] @ self.T_cam_body
         T_wb1 = self.X[-1] @ self.T_cam_body
-        T_pred, v_pred = predict(pim, T_wb0, self.v)
+        T_pred, v_pred = predict(pim, T_wb0, self.v, self.bias)
         dt = (t1 - t0) * 1e-9
         self.v = v_pred + (T_wb1[:3, 3] - T_pred[:3, 3]) / dt
 
@@ -412,6 +453,7 @@ class DynamicSLAM:
             "frames_lost": len(result["lost"]),
             "lost": result["lost"],
             "imu_initialised": self.imu_ready,
+            "imu_window_optimisations": self.imu_windows,
             "timing": {"slam_fps": result["fps"], "seconds": result["seconds"], "per_stage_ms": timing},
             **extra,
         }

@@ -109,3 +109,10 @@ def test_live_feed_while_slam_runs(seq_dir, tmp_path):
     srv.close()
     assert [m["frame"] for m in lines] == list(range(seq.n))
     assert any(m["targets"] for m in lines) and all(len(m["agent"]["position"]) == 3 for m in lines)
+
+
+def test_tight_imu_mode_puts_imu_factors_in_the_window(long_seq, tmp_path):
+    r = run_slam(long_seq, tmp_path / "t", "gt", SlamConfig(imu="tight"), progress=False)
+    assert r["config"]["backend"] == "window" and r["imu_initialised"]
+    assert r["imu_window_optimisations"] >= 10 and r["frames_lost"] == 0
+    assert evaluate(long_seq, tmp_path / "t")["agent"]["ate_rmse_m"] < 0.1

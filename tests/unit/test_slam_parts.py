@@ -160,3 +160,55 @@ def test_visual_inertial_init_recovers_gravity_and_velocity():
     G = gravity_alignment(g)
     np.testing.assert_allclose(G[:3, :3] @ g, [0, 0, -np.linalg.norm(g)], atol=1e-9)
     assert inv_T(G).shape == (4, 4)
+
+
+def test_tight_window_recovers_known_motion_from_stereo_and_imu():
+    """Body on a GTSAM ConstantTwistScenario; the camera looks along body x; stereo observations
+    of known landmarks with pixel noise; front-end poses perturbed; the window with the IMU
+    factors (combined, biased IMU) brings poses and velocities back to the truth."""
+    import gtsam
+
+    from perception.slam.backend import WindowFrame, WindowSmoother
+    from perception.slam.imu import combined_params
+
+    rng = np.random.default_rng(4)
+    sc = gtsam.ConstantTwistScenario(np.array([0.0, 0.0, 0.3]), np.array([6.0, 0.0, 0.0]))
+    noise = {"accel_bias_random_walk_m_s3_sqrt_hz": 1e-3, "gyro_bias_random_walk_rad_s2_sqrt_hz": 1e-5}
+    cp = combined_params(noise)
+    bias_true = gtsam.imuBias.ConstantBias(np.array([0.04, -0.03, 0.02]), np.array([1e-3, -5e-4, 2e-4]))
+    runner = gtsam.ScenarioRunner(sc, cp, 0.005, bias_true)
+    t = np.arange(0, 2.0 + 1e-9, 0.005)
+    w = np.array([runner.actualAngularVelocity(x) for x in t]) + bias_true.gyroscope()
+    a = np.array([runner.actualSpecificForce(x) for x in t]) + bias_true.accelerometer()
+    imu = ImuStream({"t_ns": np.rint(t * 1e9).astype(np.int64), **{f"w{c}": w[:, j] for j, c in enumerate("xyz")},
+                     **{f"a{c}": a[:, j] for j, c in enumerate("xyz")}})  # fmt: skip
+    T_body_cam = make_T(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]), [0.5, 0.2, 1.0])
+    L = np.column_stack([rng.uniform(5, 40, 400), rng.uniform(-25, 25, 400), rng.uniform(-3, 6, 400)])
+    win = WindowSmoother(K, 0.4, 10, T_body_cam=T_body_cam, imu=True, bias_sigma=(2e-3, 0.05))
+    ts = np.arange(10) * 0.1
+    truth = []
+    for k, tk in enumerate(ts):
+        X_true = sc.pose(tk).matrix() @ T_body_cam
+        truth.append(X_true)
+        Pc = (L - X_true[:3, 3]) @ X_true[:3, :3]
+        ok = (Pc[:, 2] > 2) & (Pc[:, 2] < 60)
+        u = K[0, 0] * Pc[ok, 0] / Pc[ok, 2] + K[0, 2] + rng.normal(0, 0.5, ok.sum())
+        v = K[1, 1] * Pc[ok, 1] / Pc[ok, 2] + K[1, 2] + rng.normal(0, 0.5, ok.sum())
+        inside = (u > 0) & (u < 640) & (v > 0) & (v < 480)
+        obs = [(int(i), float(a_), float(b_), float(z)) for i, a_, b_, z in
+               zip(np.flatnonzero(ok)[inside], u[inside], v[inside], Pc[ok, 2][inside], strict=True)]  # fmt: skip
+        X0 = X_true if k == 0 else X_true @ make_T(so3_exp(rng.normal(0, 0.008, 3)), rng.normal(0, 0.08, 3))
+        f = WindowFrame(k, X0, obs, (0.5, 0.05))
+        f.v = sc.velocity_n(0.0) if k == 0 else sc.velocity_n(tk) + rng.normal(0, 0.3, 3)
+        f.bias = gtsam.imuBias.ConstantBias()
+        f.fresh = k == 0
+        if k > 0:
+            f.pim = imu.preintegrate(cp, int(ts[k - 1] * 1e9), int(tk * 1e9))
+        win.add(f)
+    before = max(np.linalg.norm(f.X[:3, 3] - T[:3, 3]) for f, T in zip(win.frames, truth, strict=True))
+    out = win.optimize()
+    after = max(np.linalg.norm(out[k][:3, 3] - truth[k][:3, 3]) for k in range(10))
+    rot = max(rot_angle_deg(out[k][:3, :3].T @ truth[k][:3, :3]) for k in range(10))
+    assert before > 0.1 and after < 0.02 and rot < 0.1
+    v_err = max(np.linalg.norm(f.v - sc.velocity_n(tk)) for f, tk in zip(win.frames, ts, strict=True))
+    assert v_err < 0.05
