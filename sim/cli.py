@@ -189,7 +189,14 @@ def cmd_train_flow(a: argparse.Namespace) -> int:
 def cmd_slam(a: argparse.Namespace) -> int:
     from perception.slam.system import SlamConfig, run_slam
 
-    cfg = SlamConfig(mode=a.mode, imu=a.imu, use_flow=not a.no_flow, use_masks=not a.no_masks, backend=a.backend)
+    cfg = SlamConfig(
+        mode=a.mode,
+        imu=a.imu,
+        use_flow=not a.no_flow,
+        use_masks=not a.no_masks,
+        backend=a.backend,
+        object_motion=a.object_motion,
+    )
     r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite, feed=a.feed)
     ms = r["timing"]["per_stage_ms"]
     print(
@@ -354,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["none", "window"],
         default="none",
         help="GTSAM sliding window over 15 frames (opt-in, see perception/slam/backend.py)",
+    )
+    sl.add_argument(
+        "--object-motion", action="store_true", help="fuse each moving target's SE(3) motion velocity (opt-in)"
     )
     sl.add_argument("--no-flow", action="store_true", help="ablation: descriptor matching instead of flow")
     sl.add_argument("--no-masks", action="store_true", help="ablation: no instance masks (no targets)")

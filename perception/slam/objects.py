@@ -41,6 +41,43 @@ class Track:
         return self.votes.most_common(1)[0][0]
 
 
+def scene_flow_points(
+    mask: np.ndarray,
+    depth0: np.ndarray,
+    depth1: np.ndarray,
+    flow: np.ndarray,
+    K: np.ndarray,
+    T_w_c0: np.ndarray,
+    T_w_c1: np.ndarray,
+    max_pixels: int = 400,
+    rng=None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """World points of a mask at t (depth0) and where the flow carries them at t+1 (depth1):
+    (P0, P1), each (N, 3); None when fewer than 10 pixels have depth at both ends."""
+    ys, xs = np.nonzero(mask & (depth0 > 0))
+    if len(xs) < 10:
+        return None
+    if len(xs) > max_pixels:
+        sel = (rng or np.random.default_rng(0)).choice(len(xs), max_pixels, replace=False)
+        ys, xs = ys[sel], xs[sel]
+    uv0 = np.column_stack([xs, ys]).astype(np.float64)
+    uv1 = uv0 + sample_flow(flow, uv0)
+    H, W = depth1.shape
+    inside = (uv1[:, 0] >= 0) & (uv1[:, 0] <= W - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= H - 1)
+    ij = np.clip(np.rint(uv1).astype(int), 0, [W - 1, H - 1])
+    z1 = depth1[ij[:, 1], ij[:, 0]]
+    ok = inside & (z1 > 0)
+    if ok.sum() < 10:
+        return None
+    z0 = depth0[ys[ok], xs[ok]]
+
+    def world(uv, z, T):
+        P = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z])
+        return P @ T[:3, :3].T + T[:3, 3]
+
+    return world(uv0[ok], z0, T_w_c0), world(uv1[ok], z1[ok], T_w_c1)
+
+
 def scene_flow_moving(
     mask: np.ndarray,
     depth0: np.ndarray,
@@ -55,43 +92,60 @@ def scene_flow_moving(
     rng=None,
     baseline_m: float = 0.0,
     disparity_sigma_px: float = 0.25,
+    points: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[bool | None, float]:
     """(moving, share of pixels above the threshold) of one mask; None when too few pixels have
-    depth at both ends."""
-    ys, xs = np.nonzero(mask & (depth0 > 0))
-    if len(xs) < 10:
+    depth at both ends. ``points``: the (P0, P1) of scene_flow_points, when already computed."""
+    pts = points or scene_flow_points(mask, depth0, depth1, flow, K, T_w_c0, T_w_c1, max_pixels, rng)
+    if pts is None:
         return None, 0.0
-    if len(xs) > max_pixels:
-        sel = (rng or np.random.default_rng(0)).choice(len(xs), max_pixels, replace=False)
-        ys, xs = ys[sel], xs[sel]
-    uv0 = np.column_stack([xs, ys]).astype(np.float64)
-    uv1 = uv0 + sample_flow(flow, uv0)
-    H, W = depth1.shape
-    inside = (uv1[:, 0] >= 0) & (uv1[:, 0] <= W - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= H - 1)
-    ij = np.clip(np.rint(uv1).astype(int), 0, [W - 1, H - 1])
-    z1 = depth1[ij[:, 1], ij[:, 0]]
-    ok = inside & (z1 > 0)
-    if ok.sum() < 10:
-        return None, 0.0
-    z0 = depth0[ys[ok], xs[ok]]
-
-    def world(uv, z, T):
-        P = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z])
-        return P @ T[:3, :3].T + T[:3, 3]
-
-    P1 = world(uv1[ok], z1[ok], T_w_c1)
-    d = P1 - world(uv0[ok], z0, T_w_c0)  # scene flow (eq. 7), world frame, m per frame interval
+    P0, P1 = pts
+    d = P1 - P0  # scene flow (eq. 7), world frame, m per frame interval
     # stereo measures depth far less precisely than the image position: split the scene flow into
     # its part along the viewing ray and across it, and hold the ray part to the depth noise
     ray = P1 - T_w_c1[:3, 3]
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     along_signed = (d * ray).sum(1)
     across = np.linalg.norm(d - along_signed[:, None] * ray, axis=1)
-    z = np.maximum(z0, z1[ok])
+    z = np.maximum(((P0 - T_w_c0[:3, 3]) @ T_w_c0[:3, 2]), ((P1 - T_w_c1[:3, 3]) @ T_w_c1[:3, 2]))
     sigma_z = z * z * disparity_sigma_px / (K[0, 0] * baseline_m) if baseline_m > 0 else np.zeros_like(z)
     exceed = (across > threshold_m) | (np.abs(along_signed) > np.maximum(threshold_m, 3.0 * np.sqrt(2.0) * sigma_z))
     s = float(exceed.mean())
     return s > share, s
+
+
+def kabsch(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """The rigid motion H (4x4) minimising sum |H P_i - Q_i|^2."""
+    cp, cq = P.mean(0), Q.mean(0)
+    U, _, Vt = np.linalg.svd((P - cp).T @ (Q - cq))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    H = np.eye(4)
+    H[:3, :3], H[:3, 3] = R, cq - R @ cp
+    return H
+
+
+def object_motion(
+    P0: np.ndarray, P1: np.ndarray, threshold_m: float = 0.5, iterations: int = 48, rng=None
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """An object's SE(3) motion in the world, ^kH_(k-1) with P1 ~ H P0 (eq. 5-6: the points of its
+    mask at k-1 and where the flow carries them at k), by 3-point RANSAC and a Kabsch refit on the
+    inliers. Returns (H, inlier mask) or None when fewer than 6 points agree."""
+    n = len(P0)
+    if n < 6:
+        return None
+    rng = rng or np.random.default_rng(0)
+    best = None
+    for _ in range(iterations):
+        idx = rng.choice(n, 3, replace=False)
+        H = kabsch(P0[idx], P1[idx])
+        inl = np.linalg.norm(P0 @ H[:3, :3].T + H[:3, 3] - P1, axis=1) < threshold_m
+        if best is None or inl.sum() > best.sum():
+            best = inl
+    if best.sum() < 6:
+        return None
+    H = kabsch(P0[best], P1[best])
+    return H, best
 
 
 def centroid(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, T_w_c: np.ndarray, class_id: int):
@@ -152,6 +206,14 @@ class CVFilter:
         S = H @ self.P @ H.T + np.eye(3) * sigma**2
         Kg = self.P @ H.T @ np.linalg.inv(S)
         self.x = self.x + Kg @ (z - H @ self.x)
+        self.P = (np.eye(6) - Kg @ H) @ self.P
+
+    def update_velocity(self, v: np.ndarray, sigma: float) -> None:
+        """A direct velocity measurement (m/s, world), e.g. from the object's SE(3) motion."""
+        H = np.hstack([np.zeros((3, 3)), np.eye(3)])
+        S = H @ self.P @ H.T + np.eye(3) * sigma**2
+        Kg = self.P @ H.T @ np.linalg.inv(S)
+        self.x = self.x + Kg @ (v - H @ self.x)
         self.P = (np.eye(6) - Kg @ H) @ self.P
 
     @property

@@ -42,7 +42,15 @@ from perception.slam.imu import (
     predict,
     preint_params,
 )
-from perception.slam.objects import CVFilter, Tracker, centroid, position_sigma_m, scene_flow_moving
+from perception.slam.objects import (
+    CVFilter,
+    Tracker,
+    centroid,
+    object_motion,
+    position_sigma_m,
+    scene_flow_moving,
+    scene_flow_points,
+)
 from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
 from sim.geometry import inv_T
@@ -61,6 +69,10 @@ class SlamConfig:
     init_frames: int = 10
     moving_threshold_m: float = 0.15  # scene flow per frame interval (m)
     moving_share: float = 0.5
+    # the velocity of each moving target's SE(3) motion (eq. 5-6) as a measurement of its filter:
+    # measured velocity RMSE default 2.92 -> 2.26, convoy 4.33 -> 4.07, but urban 4.31 -> 7.35 m/s
+    # (occlusions corrupt the flow correspondences), hence opt-in
+    object_motion: bool = False
     imu_prior_sigma_m: float = 0.05
     imu_prior_sigma_deg: float = 0.3
     map_every: int = 5
@@ -143,6 +155,7 @@ class DynamicSLAM:
         self._window_v = False  # the window estimated this frame's velocity (tight mode)
         self.imu_windows = 0  # window optimisations that held IMU factors
         self.moving: dict[int, list[bool]] = defaultdict(list)  # track id -> recent moving tests
+        self.object_velocity: dict[int, tuple] = {}  # track id -> (velocity, sigma) of its last motion
         self._prev: dict | None = None
         self._seconds = 0.0
 
@@ -385,6 +398,21 @@ class DynamicSLAM:
         dt = (t1 - t0) * 1e-9
         self.v = v_pred + (T_wb1[:3, 3] - T_pred[:3, 3]) / dt
 
+    def _object_velocity(self, pts, dt: float):
+        """(velocity m/s, sigma) of a moving target from its SE(3) motion over the last interval
+        (object_motion, eq. 5-6): the motion of its inlier points' centroid; None if no motion fits."""
+        P0, P1 = pts
+        z = float(np.median(np.linalg.norm(P1 - self.X[-1][:3, 3], axis=1)))
+        sigma_z = z * z * 0.25 / (self.K[0, 0] * max(self.meta.baseline_m, 1e-6))
+        fit = object_motion(P0, P1, threshold_m=max(0.5, 2.0 * sigma_z), rng=np.random.default_rng(len(self.X)))
+        if fit is None:
+            return None
+        H, inl = fit
+        c = P0[inl].mean(0)
+        v = (H[:3, :3] @ c + H[:3, 3] - c) / dt
+        spread = np.std(P1[inl] - P0[inl], axis=0).max()
+        return v, 0.3 + spread / np.sqrt(min(int(inl.sum()), 20)) / dt
+
     def _static_tags(self, k: int) -> set[int]:
         """Tags of frame k whose track was last tested static (their points may help the pose)."""
         out = set()
@@ -398,21 +426,21 @@ class DynamicSLAM:
         cfg = self.cfg
         # moving test for the instances of k-1 (flow k-1 -> k, depth at both, poses at both)
         if prev is not None and prev["labels"] is not None and prev["flow"] is not None and k > 0:
+            dt = (self.t_ns[k] - self.t_ns[k - 1]) * 1e-9
             for tag, track in self.assoc.get(k - 1, {}).items():
-                m, _ = scene_flow_moving(
-                    prev["labels"] == tag,
-                    prev["depth"],
-                    depth,
-                    prev["flow"],
-                    self.K,
-                    self.X[-2],
-                    self.X[-1],
-                    cfg.moving_threshold_m,
-                    cfg.moving_share,
-                    baseline_m=self.meta.baseline_m,
+                pts = scene_flow_points(
+                    prev["labels"] == tag, prev["depth"], depth, prev["flow"], self.K, self.X[-2], self.X[-1]
                 )
+                if pts is None:
+                    continue
+                m, _ = scene_flow_moving(
+                    None, None, None, None, self.K, self.X[-2], self.X[-1], cfg.moving_threshold_m,
+                    cfg.moving_share, baseline_m=self.meta.baseline_m, points=pts,
+                )  # fmt: skip
                 if m is not None:
                     self.moving[track.id].append(bool(m))
+                if m and cfg.object_motion:
+                    self.object_velocity[track.id] = self._object_velocity(pts, dt)
         masks = {int(d["id"]): labels == int(d["id"]) for d in pri.detections if (labels == int(d["id"])).any()}
         cls = {int(d["id"]): int(d["class_id"]) for d in pri.detections}
         assoc = self.tracker.associate(k, masks, prev["flow"] if prev is not None else None)
@@ -429,6 +457,9 @@ class DynamicSLAM:
             if track.filter is None:
                 track.filter = CVFilter(c, sigma)
             track.filter.update(t_s, c, sigma, bool(moving) if tests else None)
+            vel = self.object_velocity.pop(track.id, None)
+            if vel is not None and moving:
+                track.filter.update_velocity(*vel)
             p, v = track.filter.position, track.filter.velocity
             self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving])
 

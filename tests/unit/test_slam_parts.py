@@ -212,3 +212,27 @@ def test_tight_window_recovers_known_motion_from_stereo_and_imu():
     assert before > 0.1 and after < 0.02 and rot < 0.1
     v_err = max(np.linalg.norm(f.v - sc.velocity_n(tk)) for f, tk in zip(win.frames, ts, strict=True))
     assert v_err < 0.05
+
+
+def test_object_motion_recovers_a_known_rigid_motion_under_noise_and_outliers():
+    from perception.slam.objects import object_motion
+
+    rng = np.random.default_rng(5)
+    P0 = np.column_stack([rng.uniform(-3, 3, 300), rng.uniform(-1.5, 1.5, 300), rng.uniform(0, 2.5, 300)]) + [40, 5, 0]
+    H = make_T(so3_exp([0.0, 0.0, 0.12]), [0.9, -0.3, 0.02])  # a turning vehicle, one frame interval
+    P1 = P0 @ H[:3, :3].T + H[:3, 3] + rng.normal(0, 0.03, P0.shape)
+    bad = rng.choice(300, 60, replace=False)
+    P1[bad] += rng.uniform(-5, 5, (60, 3))  # flow into the background
+    Hm, inl = object_motion(P0, P1, threshold_m=0.2, rng=np.random.default_rng(0))
+    assert rot_angle_deg(Hm[:3, :3].T @ H[:3, :3]) < 0.5 and np.linalg.norm(Hm[:3, 3] - H[:3, 3]) < 0.1
+    assert inl[bad].mean() < 0.1 and np.delete(inl, bad).mean() > 0.95
+    assert object_motion(P0[:4], P1[:4]) is None
+
+
+def test_velocity_measurement_pulls_the_target_filter():
+    from perception.slam.objects import CVFilter
+
+    f = CVFilter(np.zeros(3), 1.0)
+    f.update(0.0, np.zeros(3), 1.0, True)
+    f.update_velocity(np.array([5.0, 0.0, 0.0]), 0.1)
+    assert f.velocity[0] > 4.9 and abs(f.velocity[1]) < 1e-9
