@@ -277,4 +277,7 @@ class Tracker:
         for tag, t in out.items():
             t.last_mask = masks[tag]
             t.last_frame = frame
+        for t in self.tracks.values():  # a track past the gap can never match again: free its mask
+            if t.last_mask is not None and frame - t.last_frame > self.max_gap:
+                t.last_mask = None
         return out

@@ -76,6 +76,7 @@ class SlamConfig:
     imu_prior_sigma_m: float = 0.05
     imu_prior_sigma_deg: float = 0.3
     map_every: int = 5
+    map_voxel_m: float = 0.25  # one static map point per voxel of this size
     # GTSAM sliding window: measured it helps far-range views (air-threat ATE 1.04 -> 0.36 m) but
     # not yet near ones (default 0.023 -> 0.041 m), so it is opt-in until it carries marginals and IMU
     backend: str = "none"  # none | window
@@ -317,6 +318,8 @@ class DynamicSLAM:
         feats.track[cur_idx[ok]] = sub.track[idx[ok]]
         if k % cfg.map_every == 0:
             self.map_pts.append(P[inl] @ X_prev[:3, :3].T + X_prev[:3, 3])
+            if len(self.map_pts) > 20:  # the map stays bounded by the area seen, not the run length
+                self.map_pts = [voxel_filter(np.concatenate(self.map_pts), cfg.map_voxel_m)]
         return X
 
     def _publish(self, est: FrameEstimate) -> None:
@@ -474,7 +477,7 @@ class DynamicSLAM:
             r[3] = self.tracker.tracks[r[2]].class_id
             rows.append([*r[:4], *(f"{x:.6f}" for x in r[4:10]), r[10]])
         fmt.write_csv(out / "targets.csv", fmt.TARGET_COLUMNS, rows)
-        pts = np.concatenate(self.map_pts) if self.map_pts else np.zeros((0, 3))
+        pts = voxel_filter(np.concatenate(self.map_pts), self.cfg.map_voxel_m) if self.map_pts else np.zeros((0, 3))
         write_ply(out / "map.ply", pts)
         timing = {k: float(np.median(v)) for k, v in self.timing.items() if v}
         meta = {
@@ -489,6 +492,14 @@ class DynamicSLAM:
             **extra,
         }
         (out / "run.json").write_text(fmt.dumps_json(meta))
+
+
+def voxel_filter(P: np.ndarray, voxel_m: float) -> np.ndarray:
+    """The first point of each occupied voxel (in order of arrival)."""
+    if len(P) == 0:
+        return P
+    _, first = np.unique(np.floor(P / voxel_m).astype(np.int64), axis=0, return_index=True)
+    return P[np.sort(first)]
 
 
 def write_ply(path: Path, pts: np.ndarray) -> None:

@@ -1,0 +1,121 @@
+"""SLAM speed and memory over a long run (issue: >= 10 frames/s at 640x480 on 2 cores with the
+priors precomputed; memory flat over 2,000 frames, the window bounds it).
+
+    python -m eval.slam_bench [--scenario endurance] [--frames 2000] [--priors gt] [--out DIR]
+
+Generates the scenario once into the benchmark cache (or reuses it), runs `bfm slam`'s
+DynamicSLAM over it and samples the process's resident memory every ``--every`` frames. Prints
+SLAM frames/s (the per-frame work, images and priors read from disk excluded, as ORB-SLAM's
+figure is quoted), the median per-stage ms, the RSS at a few points and its growth per 1,000
+frames over the second half of the run; writes slam_bench.json (and the run output) to --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def rss_mb() -> float:
+    """Resident memory of this process (MB), from /proc (Linux)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def slam_bench(
+    scenario: str = "endurance",
+    frames: int | None = None,
+    priors: str = "gt",
+    out: str | Path = "runs/bench/slam",
+    cache: str | Path = "runs/cache",
+    every: int = 50,
+    imu: str = "loose",
+    progress: bool = True,
+) -> dict:
+    from eval.bench import sequence_for
+    from perception.slam.system import DynamicSLAM, SlamConfig, open_priors
+    from sim import format as fmt
+
+    seq_dir, reused = sequence_for(scenario, frames, Path(cache), progress)
+    seq = fmt.Sequence(seq_dir)
+    cfg = SlamConfig(imu=imu).resolved()
+    src = open_priors(seq, priors)
+    slam = DynamicSLAM(seq.meta, cfg, imu=seq.imu())
+    samples = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=seq.n, unit="frame", desc="slam bench", file=sys.stderr)
+    t0 = time.perf_counter()
+    for k in range(seq.n):
+        slam.step(seq.rgb(k), seq.rgb(k, 1), int(seq.t_ns[k]), src.get(k) if src else None)
+        if k % every == 0 or k == seq.n - 1:
+            samples.append((k + 1, rss_mb()))
+        if bar is not None:
+            bar.update(1)
+    wall = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    if src is not None:
+        src.close()
+    r = slam.result()
+    out = Path(out)
+    slam.write(out, r, {"sequence": str(seq_dir), "priors": priors})
+    n = np.array([s[0] for s in samples], float)
+    m = np.array([s[1] for s in samples])
+    half = n >= n[-1] / 2
+    slope = float(np.polyfit(n[half], m[half], 1)[0] * 1000) if half.sum() >= 2 else float("nan")
+    timing = {k: float(np.median(v)) for k, v in slam.timing.items() if v}
+    res = {
+        "sequence": str(seq_dir),
+        "sequence_reused": reused,
+        "frames": seq.n,
+        "image_size": [seq.meta.width, seq.meta.height],
+        "priors": priors,
+        "imu": imu,
+        "slam_fps": r["fps"],
+        "loop_fps_with_reading": seq.n / wall,
+        "median_ms_per_stage": timing,
+        "frames_lost": len(r["lost"]),
+        "rss_mb": [[int(a), float(b)] for a, b in samples],
+        "rss_growth_mb_per_1000_frames_second_half": slope,
+        "tracks": len(slam.tracker.tracks),
+    }
+    (out / "slam_bench.json").write_text(json.dumps(res, indent=1) + "\n")
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m eval.slam_bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenario", default="endurance")
+    p.add_argument("--frames", type=int, help="frames (default: the scenario's)")
+    p.add_argument("--priors", default="gt", help="gt or a priors name under the sequence")
+    p.add_argument("--imu", choices=["loose", "tight", "off"], default="loose")
+    p.add_argument("--out", default="runs/bench/slam")
+    p.add_argument("--cache", default="runs/cache")
+    p.add_argument("--every", type=int, default=50, help="sample memory every N frames")
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args(argv)
+    r = slam_bench(a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet)
+    pts = r["rss_mb"]
+    marks = [pts[0], pts[len(pts) // 4], pts[len(pts) // 2], pts[-1]]
+    print(
+        f"{r['frames']} frames at {r['image_size'][0]}x{r['image_size'][1]}: SLAM {r['slam_fps']:.1f} frames/s "
+        f"({r['loop_fps_with_reading']:.1f} with reading), {r['frames_lost']} lost; RSS "
+        + ", ".join(f"{m:.0f} MB at {k}" for k, m in marks)
+        + f"; growth {r['rss_growth_mb_per_1000_frames_second_half']:.1f} MB per 1000 frames (second half)"
+    )
+    print("ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["median_ms_per_stage"].items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
