@@ -51,6 +51,7 @@ from perception.slam.objects import (
     scene_flow_moving,
     scene_flow_points,
 )
+from perception.slam.shapes import DEFAULT_OFFSETS, corrected_centre, load_offsets
 from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
 from sim.geometry import inv_T
@@ -73,6 +74,9 @@ class SlamConfig:
     # measured velocity RMSE default 2.92 -> 2.26, convoy 4.33 -> 4.07, but urban 4.31 -> 7.35 m/s
     # (occlusions corrupt the flow correspondences), hence opt-in
     object_motion: bool = False
+    # per-class offsets of the visible centre from the target's centre, learned on the training
+    # split (perception/slam/shapes.py); "" = none
+    class_offsets: str = str(DEFAULT_OFFSETS)
     imu_prior_sigma_m: float = 0.05
     imu_prior_sigma_deg: float = 0.3
     map_every: int = 5
@@ -157,6 +161,7 @@ class DynamicSLAM:
         self.imu_windows = 0  # window optimisations that held IMU factors
         self.moving: dict[int, list[bool]] = defaultdict(list)  # track id -> recent moving tests
         self.object_velocity: dict[int, tuple] = {}  # track id -> (velocity, sigma) of its last motion
+        self.offsets = load_offsets(self.cfg.class_offsets) if self.cfg.class_offsets else {}
         self._prev: dict | None = None
         self._seconds = 0.0
 
@@ -456,6 +461,9 @@ class DynamicSLAM:
                 continue
             tests = self.moving.get(track.id, [])
             moving = int(sum(tests[-3:]) * 2 > len(tests[-3:])) if tests else 0
+            if self.offsets:
+                vel = track.filter.velocity if (track.filter is not None and moving) else None
+                c = corrected_centre(c, track.class_id, self.offsets, vel)
             sigma = position_sigma_m(float(np.linalg.norm(c - self.X[-1][:3, 3])), self.K[0, 0], self.meta.baseline_m)
             if track.filter is None:
                 track.filter = CVFilter(c, sigma)
