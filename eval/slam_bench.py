@@ -38,6 +38,7 @@ def slam_bench(
     every: int = 50,
     imu: str = "loose",
     progress: bool = True,
+    limit: int | None = None,
 ) -> dict:
     from eval.bench import sequence_for
     from perception.slam.system import DynamicSLAM, SlamConfig, open_priors
@@ -48,16 +49,17 @@ def slam_bench(
     cfg = SlamConfig(imu=imu).resolved()
     src = open_priors(seq, priors)
     slam = DynamicSLAM(seq.meta, cfg, imu=seq.imu())
+    n = min(seq.n, limit) if limit else seq.n
     samples = []
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=seq.n, unit="frame", desc="slam bench", file=sys.stderr)
+        bar = tqdm(total=n, unit="frame", desc="slam bench", file=sys.stderr)
     t0 = time.perf_counter()
-    for k in range(seq.n):
+    for k in range(n):
         slam.step(seq.rgb(k), seq.rgb(k, 1), int(seq.t_ns[k]), src.get(k) if src else None)
-        if k % every == 0 or k == seq.n - 1:
+        if k % every == 0 or k == n - 1:
             samples.append((k + 1, rss_mb()))
         if bar is not None:
             bar.update(1)
@@ -69,20 +71,20 @@ def slam_bench(
     r = slam.result()
     out = Path(out)
     slam.write(out, r, {"sequence": str(seq_dir), "priors": priors})
-    n = np.array([s[0] for s in samples], float)
+    fr = np.array([s[0] for s in samples], float)
     m = np.array([s[1] for s in samples])
-    half = n >= n[-1] / 2
-    slope = float(np.polyfit(n[half], m[half], 1)[0] * 1000) if half.sum() >= 2 else float("nan")
+    half = fr >= fr[-1] / 2
+    slope = float(np.polyfit(fr[half], m[half], 1)[0] * 1000) if half.sum() >= 2 else float("nan")
     timing = {k: float(np.median(v)) for k, v in slam.timing.items() if v}
     res = {
         "sequence": str(seq_dir),
         "sequence_reused": reused,
-        "frames": seq.n,
+        "frames": n,
         "image_size": [seq.meta.width, seq.meta.height],
         "priors": priors,
         "imu": imu,
         "slam_fps": r["fps"],
-        "loop_fps_with_reading": seq.n / wall,
+        "loop_fps_with_reading": n / wall,
         "median_ms_per_stage": timing,
         "frames_lost": len(r["lost"]),
         "rss_mb": [[int(a), float(b)] for a, b in samples],
@@ -102,9 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="runs/bench/slam")
     p.add_argument("--cache", default="runs/cache")
     p.add_argument("--every", type=int, default=50, help="sample memory every N frames")
+    p.add_argument("--limit", type=int, help="only the first N frames of the sequence")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
-    r = slam_bench(a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet)
+    r = slam_bench(a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet, a.limit)
     pts = r["rss_mb"]
     marks = [pts[0], pts[len(pts) // 4], pts[len(pts) // 2], pts[-1]]
     print(

@@ -15,7 +15,15 @@ CombinedImuFactor over their preintegrated IMU (bias random walk included) inste
 front end's relative motion; the stereo factors see the camera through body_P_sensor. The oldest
 velocity and bias get priors at their estimates (velocity 0.05 m/s, bias at the sequence's
 initial bias spread when they come straight from the initialisation).
-Not built yet: the dynamic point motion e_mo and object smoothness e_o terms (CustomFactor).
+Dynamic objects (``WindowFrame.dyn``: (point id, object id, u, v, z) of keypoints on moving
+targets, point ids carried across frames by the flow): every observation is a point variable
+M of that frame (the point moves) with its stereo factor; each moving object o has a motion
+H_o,k in SE(3) per frame (world frame, frame k-1 -> k, eq. 5-6) and
+- e_mo, dynamic point motion: m_k - H_o,k m_(k-1) = 0 for a point seen at k-1 and k
+  (a CustomFactor, analytic Jacobians; 0.1 m noise), which ties the object's points together;
+- e_o, object motion smoothness: BetweenFactorPose3(H_o,k-1, H_o,k, identity) (constant motion,
+  0.1 rad / 0.2 m per frame).
+The refined motions come back from ``optimize`` in ``object_motions``: {(object id, k): H}.
 """
 
 from __future__ import annotations
@@ -39,6 +47,29 @@ class WindowFrame:
     v: np.ndarray | None = None
     bias: object | None = None
     fresh: bool = False  # v and bias come straight from the initialisation (loose priors)
+    dyn: list = field(default_factory=list)  # (point id, object id, u, v, z) on moving targets
+    motion_guess: dict = field(default_factory=dict)  # object id -> initial H (4x4) of k-1 -> k
+
+
+def point_motion_factor(noise, h_key: int, m0_key: int, m1_key: int):
+    """e_mo: m1 - H m0 (3,), H in SE(3) (GTSAM's right perturbation H Exp([w, v])), as a
+    CustomFactor: d/dw = R [m0]x, d/dv = -R, d/dm0 = -R, d/dm1 = I."""
+    import gtsam
+
+    def error(this, values, jac):
+        Hp = values.atPose3(this.keys()[0])
+        m0 = values.atPoint3(this.keys()[1])
+        m1 = values.atPoint3(this.keys()[2])
+        R = Hp.rotation().matrix()
+        e = m1 - (R @ m0 + Hp.translation())
+        if jac is not None:
+            mx = np.array([[0.0, -m0[2], m0[1]], [m0[2], 0.0, -m0[0]], [-m0[1], m0[0], 0.0]])
+            jac[0] = np.hstack([R @ mx, -R])
+            jac[1] = -R
+            jac[2] = np.eye(3)
+        return e
+
+    return gtsam.CustomFactor(noise, [h_key, m0_key, m1_key], error)
 
 
 class WindowSmoother:
@@ -72,6 +103,9 @@ class WindowSmoother:
         self.T_cb = np.linalg.inv(self.T_bc)
         self.bias_sigma = bias_sigma
         self.imu_factors = 0  # IMU factors in the last optimisation
+        self.object_motions: dict[tuple[int, int], np.ndarray] = {}
+        self.point_sigma_m = 0.1
+        self.motion_sigma = (0.1, 0.2)  # (rotation rad, translation m) of the change per frame
 
     def reset(self) -> None:
         self.frames.clear()
@@ -145,6 +179,7 @@ class WindowSmoother:
         if landmarks < 10:
             return {}
         self.imu_factors = n_imu
+        hkeys = self._add_objects(graph, values, frames, body)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.iterations)
         try:
@@ -160,4 +195,56 @@ class WindowSmoother:
                 f.bias = result.atConstantBias(B(f.k))
                 f.fresh = False
             out[f.k] = f.X
+        self.object_motions = {ok: result.atPose3(key).matrix() for ok, key in hkeys.items()}
         return out
+
+    def _add_objects(self, graph, values, frames: list[WindowFrame], body: bool) -> dict:
+        """Point variables, stereo factors, e_mo and e_o of the moving objects; returns
+        {(object id, k): key of H}."""
+        gtsam = self.gtsam
+        if not any(f.dyn for f in frames):
+            return {}
+        M = gtsam.symbol_shorthand.M
+        H = gtsam.symbol_shorthand.H
+        X = gtsam.symbol_shorthand.X
+        Kc = self.K
+        mkeys: dict[tuple[int, int], int] = {}  # (point id, k) -> key
+        hkeys: dict[tuple[int, int], int] = {}
+        pt_noise = gtsam.noiseModel.Isotropic.Sigma(3, self.point_sigma_m)
+        sr, st = self.motion_sigma
+        smooth = gtsam.noiseModel.Diagonal.Sigmas(np.array([sr] * 3 + [st] * 3))
+        weak = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.5] * 3 + [5.0] * 3))
+        counter = 0
+        prev_obs: dict[int, tuple] = {}
+        for n, f in enumerate(frames):
+            cur = {pid: (oid, u, v, z) for pid, oid, u, v, z in f.dyn}
+            links: dict[int, list[int]] = {}  # object id -> point ids seen at k-1 and k
+            for pid, (oid, *_) in cur.items():
+                if pid in prev_obs and prev_obs[pid][0] == oid:
+                    links.setdefault(oid, []).append(pid)
+            for oid, pids in links.items():
+                if len(pids) < 4:  # too few to fix a motion
+                    continue
+                hk = H(len(hkeys))
+                hkeys[(oid, f.k)] = hk
+                guess = gtsam.Pose3(f.motion_guess.get(oid, np.eye(4)))
+                values.insert(hk, guess)
+                graph.add(gtsam.PriorFactorPose3(hk, guess, weak))
+                before = hkeys.get((oid, frames[n - 1].k))
+                if before is not None:
+                    graph.add(gtsam.BetweenFactorPose3(before, hk, gtsam.Pose3(), smooth))
+                for pid in pids:
+                    for kk, fr, (_, u, v, z) in ((frames[n - 1].k, frames[n - 1], prev_obs[pid]), (f.k, f, cur[pid])):
+                        if (pid, kk) in mkeys:
+                            continue
+                        key = M(counter)
+                        counter += 1
+                        P = np.array([(u - Kc[0, 2]) / Kc[0, 0] * z, (v - Kc[1, 2]) / Kc[1, 1] * z, z])
+                        values.insert(key, fr.X[:3, :3] @ P + fr.X[:3, 3])
+                        meas = gtsam.StereoPoint2(u, u - self.fb / z, v)
+                        extra = (gtsam.Pose3(self.T_bc),) if body else ()
+                        graph.add(gtsam.GenericStereoFactor3D(meas, self.noise, X(kk), key, self.cal, *extra))
+                        mkeys[(pid, kk)] = key
+                    graph.add(point_motion_factor(pt_noise, hk, mkeys[(pid, frames[n - 1].k)], mkeys[(pid, f.k)]))
+            prev_obs = cur
+        return hkeys

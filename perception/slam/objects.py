@@ -208,13 +208,19 @@ class CVFilter:
         self.x = self.x + Kg @ (z - H @ self.x)
         self.P = (np.eye(6) - Kg @ H) @ self.P
 
-    def update_velocity(self, v: np.ndarray, sigma: float) -> None:
-        """A direct velocity measurement (m/s, world), e.g. from the object's SE(3) motion."""
+    def update_velocity(self, v: np.ndarray, sigma: float, gate: float = 16.3) -> bool:
+        """A direct velocity measurement (m/s, world), e.g. from the object's SE(3) motion; refused
+        (False) when its innovation fails the chi-square gate (3 dof, 99.9 %)."""
         H = np.hstack([np.zeros((3, 3)), np.eye(3)])
         S = H @ self.P @ H.T + np.eye(3) * sigma**2
-        Kg = self.P @ H.T @ np.linalg.inv(S)
-        self.x = self.x + Kg @ (v - H @ self.x)
+        y = v - H @ self.x
+        Si = np.linalg.inv(S)
+        if float(y @ Si @ y) > gate:
+            return False
+        Kg = self.P @ H.T @ Si
+        self.x = self.x + Kg @ y
         self.P = (np.eye(6) - Kg @ H) @ self.P
+        return True
 
     @property
     def position(self) -> np.ndarray:

@@ -70,10 +70,12 @@ class SlamConfig:
     init_frames: int = 10
     moving_threshold_m: float = 0.15  # scene flow per frame interval (m)
     moving_share: float = 0.5
-    # the velocity of each moving target's SE(3) motion (eq. 5-6) as a measurement of its filter:
-    # measured velocity RMSE default 2.92 -> 2.26, convoy 4.33 -> 4.07, but urban 4.31 -> 7.35 m/s
-    # (occlusions corrupt the flow correspondences), hence opt-in
+    # each moving target's SE(3) motion (eq. 5-6) as a velocity measurement of its filter: by
+    # RANSAC + Kabsch per frame pair, or, with the window, from the window's e_mo / e_o terms.
+    # Measured velocity RMSE without the window: default 2.92 -> 2.26, convoy 4.33 -> 4.07, but
+    # urban 4.31 -> 7.35 m/s (occlusions corrupt the flow correspondences), hence opt-in
     object_motion: bool = False
+    object_points: int = 24  # dynamic points per target and frame in the window (e_mo terms)
     # per-class offsets of the visible centre from the target's centre, learned on the training
     # split (perception/slam/shapes.py); "" = none
     class_offsets: str = str(DEFAULT_OFFSETS)
@@ -131,7 +133,7 @@ class DynamicSLAM:
         self.lost: list[int] = []
         self.timing = defaultdict(list)
         self.tracker = Tracker()
-        self.rows: list[list] = []
+        self.rows = RowLog()
         self.map_pts: list[np.ndarray] = []
         self.imu_on = self.cfg.imu != "off"
         noise = meta.raw.get("imu_noise", {})
@@ -158,6 +160,7 @@ class DynamicSLAM:
                 self.K, meta.baseline_m, self.cfg.window, T_body_cam=meta.T_body_cam0, imu=self.tight, bias_sigma=sig
             )
         self._window_v = False  # the window estimated this frame's velocity (tight mode)
+        self._window_pts: set[int] = set()  # dynamic point ids handed to the window last frame
         self.imu_windows = 0  # window optimisations that held IMU factors
         self.moving: dict[int, list[bool]] = defaultdict(list)  # track id -> recent moving tests
         self.object_velocity: dict[int, tuple] = {}  # track id -> (velocity, sigma) of its last motion
@@ -184,9 +187,7 @@ class DynamicSLAM:
                 R6 = np.kron(np.eye(2), A[:3, :3])
                 t.filter.x = R6 @ t.filter.x
                 t.filter.P = R6 @ t.filter.P @ R6.T
-        for r in self.rows:
-            r[4:7] = list(A[:3, :3] @ np.array(r[4:7]))
-            r[7:10] = list(A[:3, :3] @ np.array(r[7:10]))
+        self.rows.rotate(A[:3, :3])
         self.map_pts = [P @ A[:3, :3].T for P in self.map_pts]
 
     # ------------------------------------------------------------------ the loop
@@ -260,6 +261,8 @@ class DynamicSLAM:
         t = self._tic()
         if labels is not None and pri is not None:
             self._objects(k, pri, labels, depth, prev)
+            if self.window is not None and cfg.object_motion:
+                self._window_objects(k, prev, feats)
         self._toc("objects", t)
         self._prev = {
             "feats": feats,
@@ -292,11 +295,9 @@ class DynamicSLAM:
 
     def _rows_of(self, k: int) -> list[list]:
         out = []
-        for r in reversed(self.rows):  # rows are appended in frame order
-            if r[0] != k:
-                break
+        for r in self.rows.last(k):
             out.append(r)
-        return out[::-1]
+        return out
 
     def _track(self, k: int, prev: dict, feats: fe.Features) -> np.ndarray:
         cfg = self.cfg
@@ -406,6 +407,49 @@ class DynamicSLAM:
         dt = (t1 - t0) * 1e-9
         self.v = v_pred + (T_wb1[:3, 3] - T_pred[:3, 3]) / dt
 
+    def _window_objects(self, k: int, prev: dict | None, feats: fe.Features) -> None:
+        """Carry the keypoints of moving targets from k-1 to k by the flow (same track only) and
+        hand them to the window's frame k, which adds their e_mo / e_o terms at the next
+        optimisation; refined object motions then come back in ``self.window.object_motions``."""
+        cfg = self.cfg
+        tag_track = {tag: tr.id for tag, tr in self.assoc.get(k, {}).items()}
+        moving_tracks = {tid for tid, tests in self.moving.items() if tests and sum(tests[-3:]) * 2 > len(tests[-3:])}
+        dyn_sel = np.array([tag_track.get(int(t)) in moving_tracks for t in feats.tag], bool)
+        dyn_sel &= (feats.depth > 0.5) & (feats.depth < cfg.max_depth_m)
+        if prev is not None and prev["flow"] is not None:
+            p = prev["feats"]
+            prev_track = {tag: tr.id for tag, tr in self.assoc.get(k - 1, {}).items()}
+            psel = np.array([prev_track.get(int(t)) in moving_tracks for t in p.tag], bool)
+            if psel.any() and dyn_sel.any():
+                sub = fe.Features(p.uv[psel], p.desc[psel], p.depth[psel], p.tag[psel], p.track[psel])
+                idx, _, cur_idx = fe.flow_matches(sub, feats, prev["flow"])
+                for i, c in zip(idx, cur_idx, strict=True):
+                    if c >= 0 and dyn_sel[c] and tag_track.get(int(feats.tag[c])) == prev_track.get(int(sub.tag[i])):
+                        feats.track[c] = sub.track[i]  # the same physical point of the same target
+        wf = self.window.frames[-1] if self.window.frames else None
+        if wf is None or wf.k != k:
+            return
+        # at most cfg.object_points per target, those already in the window first (so that they link)
+        chosen: dict[int, list[int]] = defaultdict(list)
+        cand = np.flatnonzero(dyn_sel)
+        cand = sorted(cand, key=lambda i: (int(feats.track[i]) not in self._window_pts, int(feats.track[i])))
+        for i in cand:
+            tid = tag_track[int(feats.tag[i])]
+            if len(chosen[tid]) < cfg.object_points:
+                chosen[tid].append(i)
+        sel = [i for ids in chosen.values() for i in ids]
+        self._window_pts = {int(feats.track[i]) for i in sel}
+        wf.dyn = [
+            (int(feats.track[i]), tag_track[int(feats.tag[i])], *map(float, feats.uv[i]), float(feats.depth[i]))
+            for i in sel
+        ]
+        dt = (self.t_ns[k] - self.t_ns[k - 1]) * 1e-9 if k > 0 else 0.1
+        for tid in {d[1] for d in wf.dyn}:
+            f = self.tracker.tracks[tid].filter
+            if f is not None:  # a constant-velocity guess of the motion
+                wf.motion_guess[tid] = np.eye(4)
+                wf.motion_guess[tid][:3, 3] = f.velocity * dt
+
     def _object_velocity(self, pts, dt: float):
         """(velocity m/s, sigma) of a moving target from its SE(3) motion over the last interval
         (object_motion, eq. 5-6): the motion of its inlier points' centroid; None if no motion fits."""
@@ -449,6 +493,13 @@ class DynamicSLAM:
                     self.moving[track.id].append(bool(m))
                 if m and cfg.object_motion:
                     self.object_velocity[track.id] = self._object_velocity(pts, dt)
+        if cfg.object_motion and self.window is not None and k > 1:  # the window's refined motions win
+            dt = (self.t_ns[k - 1] - self.t_ns[k - 2]) * 1e-9
+            for (tid, kk), H in self.window.object_motions.items():
+                tr = self.tracker.tracks.get(tid)
+                if kk == k - 1 and tr is not None and tr.filter is not None:
+                    c = tr.filter.position
+                    self.object_velocity[tid] = ((H[:3, :3] @ c + H[:3, 3] - c) / dt, 0.5)
         masks = {int(d["id"]): labels == int(d["id"]) for d in pri.detections if (labels == int(d["id"])).any()}
         cls = {int(d["id"]): int(d["class_id"]) for d in pri.detections}
         assoc = self.tracker.associate(k, masks, prev["flow"] if prev is not None else None)
@@ -480,7 +531,7 @@ class DynamicSLAM:
         out.mkdir(parents=True, exist_ok=True)
         fmt.write_tum(out / "trajectory.tum", np.array(self.t_ns, np.int64), np.array(self.X))
         rows = []
-        for r in self.rows:  # class by vote over the whole track
+        for r in self.rows.all():  # class by vote over the whole track
             r = list(r)
             r[3] = self.tracker.tracks[r[2]].class_id
             rows.append([*r[:4], *(f"{x:.6f}" for x in r[4:10]), r[10]])
@@ -500,6 +551,45 @@ class DynamicSLAM:
             **extra,
         }
         (out / "run.json").write_text(fmt.dumps_json(meta))
+
+
+class RowLog:
+    """The per-frame target rows [frame, t_ns, track id, class id, x, y, z, vx, vy, vz, moving] in
+    growable numpy buffers (~90 bytes a row instead of a Python list's ~500)."""
+
+    def __init__(self, capacity: int = 1024):
+        self.i = np.zeros((capacity, 5), np.int64)  # frame, t_ns, track, class, moving
+        self.f = np.zeros((capacity, 6))  # position, velocity
+        self.n = 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def append(self, r: list) -> None:
+        if self.n == len(self.i):
+            self.i = np.concatenate([self.i, np.zeros_like(self.i)])
+            self.f = np.concatenate([self.f, np.zeros_like(self.f)])
+        self.i[self.n] = [r[0], r[1], r[2], r[3], r[10]]
+        self.f[self.n] = r[4:10]
+        self.n += 1
+
+    def _row(self, j: int) -> list:
+        a, b = self.i[j], self.f[j]
+        return [int(a[0]), int(a[1]), int(a[2]), int(a[3]), *map(float, b), int(a[4])]
+
+    def all(self):
+        return (self._row(j) for j in range(self.n))
+
+    def last(self, frame: int) -> list[list]:
+        """The rows of ``frame`` when it is the last frame logged."""
+        j = self.n
+        while j > 0 and self.i[j - 1, 0] == frame:
+            j -= 1
+        return [self._row(m) for m in range(j, self.n)]
+
+    def rotate(self, R: np.ndarray) -> None:
+        self.f[: self.n, :3] = self.f[: self.n, :3] @ R.T
+        self.f[: self.n, 3:] = self.f[: self.n, 3:] @ R.T
 
 
 def voxel_filter(P: np.ndarray, voxel_m: float) -> np.ndarray:

@@ -116,3 +116,21 @@ def test_tight_imu_mode_puts_imu_factors_in_the_window(long_seq, tmp_path):
     assert r["config"]["backend"] == "window" and r["imu_initialised"]
     assert r["imu_window_optimisations"] >= 10 and r["frames_lost"] == 0
     assert evaluate(long_seq, tmp_path / "t")["agent"]["ate_rmse_m"] < 0.1
+
+
+def test_window_with_object_terms_estimates_target_motion(long_seq):
+    from perception.priors import GTPriors
+    from perception.slam.system import DynamicSLAM
+
+    seq = fmt.Sequence(long_seq)
+    slam = DynamicSLAM(seq.meta, SlamConfig(backend="window", object_motion=True), imu=seq.imu())
+    r = slam.run(seq, GTPriors(seq), progress=False)
+    assert r["frames"] == 24 and not r["lost"]
+    assert any(f.dyn for f in slam.window.frames)  # moving targets' points reached the window
+    motions = slam.window.object_motions
+    assert motions, "no object motion was estimated"
+    obj = seq.objects()
+    for H in motions.values():  # a ground vehicle's motion per frame: small rotation, metres
+        assert np.degrees(np.arccos(np.clip((np.trace(H[:3, :3]) - 1) / 2, -1, 1))) < 10
+    speeds = [np.linalg.norm(t.filter.velocity) for t in slam.tracker.tracks.values() if t.filter is not None]
+    assert max(speeds) < 2 * float(np.hypot(obj["vx"], obj["vy"]).max()) + 1.0

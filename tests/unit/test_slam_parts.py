@@ -236,3 +236,75 @@ def test_velocity_measurement_pulls_the_target_filter():
     f.update(0.0, np.zeros(3), 1.0, True)
     f.update_velocity(np.array([5.0, 0.0, 0.0]), 0.1)
     assert f.velocity[0] > 4.9 and abs(f.velocity[1]) < 1e-9
+
+
+def test_point_motion_factor_jacobians_match_numerical_derivatives():
+    import gtsam
+
+    from perception.slam.backend import point_motion_factor
+
+    H, M = gtsam.symbol_shorthand.H, gtsam.symbol_shorthand.M
+    f = point_motion_factor(gtsam.noiseModel.Unit.Create(3), H(0), M(0), M(1))
+    v = gtsam.Values()
+    v.insert(H(0), gtsam.Pose3(make_T(so3_exp([0.1, -0.2, 0.3]), [1.0, 2.0, -0.5])))
+    v.insert(M(0), np.array([3.0, -1.0, 2.0]))
+    v.insert(M(1), np.array([4.0, 1.0, 1.0]))
+    J = f.linearize(v).jacobian()[0]  # whitened with a unit model: the raw Jacobian [dH dm0 dm1]
+    e0 = f.unwhitenedError(v)
+    eps = 1e-6
+    num = np.zeros((3, 12))
+    for j in range(12):
+        d = np.zeros(12)
+        d[j] = eps
+        w = gtsam.Values()
+        w.insert(H(0), v.atPose3(H(0)).retract(d[:6]))
+        w.insert(M(0), v.atPoint3(M(0)) + d[6:9])
+        w.insert(M(1), v.atPoint3(M(1)) + d[9:12])
+        num[:, j] = (f.unwhitenedError(w) - e0) / eps
+    np.testing.assert_allclose(J, num, atol=1e-4)
+
+
+def test_window_recovers_known_camera_and_object_motion():
+    """Static landmarks and a moving object's points seen in stereo with pixel noise; the camera
+    poses start perturbed and the object motions at the identity; the window with e_m, e_x, e_mo
+    and e_o returns the true camera poses and the object's SE(3) motion per frame."""
+    from perception.slam.backend import WindowFrame, WindowSmoother
+
+    rng = np.random.default_rng(6)
+    Hm = make_T(so3_exp([0.0, 0.04, 0.0]), [0.7, 0.0, 0.3])  # object motion per frame (camera-like axes)
+    L = np.column_stack([rng.uniform(-25, 25, 400), rng.uniform(-6, 3, 400), rng.uniform(10, 60, 400)])
+    obj0 = np.column_stack([rng.uniform(-3, 3, 80), rng.uniform(-1.2, 1.2, 80), rng.uniform(-1.5, 1.5, 80)]) + [
+        -6.0,
+        0.0,
+        25.0,
+    ]
+    win = WindowSmoother(K, 0.4, 8)
+    truth, obj = [], obj0
+    for k in range(8):
+        X_true = make_T(so3_exp([0.0, 0.01 * k, 0.0]), [0.0, 0.0, 0.8 * k])
+        truth.append(X_true)
+        if k:
+            obj = obj @ Hm[:3, :3].T + Hm[:3, 3]
+
+        def see(P, X_true=X_true):
+            Pc = (P - X_true[:3, 3]) @ X_true[:3, :3]
+            u = K[0, 0] * Pc[:, 0] / Pc[:, 2] + K[0, 2] + rng.normal(0, 0.5, len(P))
+            v = K[1, 1] * Pc[:, 1] / Pc[:, 2] + K[1, 2] + rng.normal(0, 0.5, len(P))
+            return u, v, Pc[:, 2]
+
+        u, v, z = see(L)
+        obs = [(i, u[i], v[i], z[i]) for i in range(len(L))]
+        u, v, z = see(obj)
+        dyn = [(1000 + i, 7, u[i], v[i], z[i]) for i in range(len(obj))]
+        X0 = X_true if k == 0 else X_true @ make_T(so3_exp(rng.normal(0, 0.005, 3)), rng.normal(0, 0.05, 3))
+        win.add(WindowFrame(k, X0, obs, (0.5, 0.05), dyn=dyn))
+    out = win.optimize()
+    assert max(np.linalg.norm(out[k][:3, 3] - truth[k][:3, 3]) for k in range(8)) < 0.02
+    assert len(win.object_motions) == 7
+    obj = obj0
+    for k in range(1, 8):  # the motion of the object's centre, frame by frame
+        H = win.object_motions[(7, k)]
+        c = obj.mean(0)
+        assert rot_angle_deg(H[:3, :3].T @ Hm[:3, :3]) < 0.3
+        assert np.linalg.norm((H[:3, :3] @ c + H[:3, 3]) - (Hm[:3, :3] @ c + Hm[:3, 3])) < 0.05
+        obj = obj @ Hm[:3, :3].T + Hm[:3, 3]
