@@ -40,6 +40,7 @@ bench: setup
 	$(PY) -m sim.bench --out runs/bench --frames 60 --repeats 3
 	$(VENV)/bin/bfm bench --scenarios default convoy urban air-threat --out runs/bench/report
 	$(PY) -m eval.tune_priors $$(ls -d runs/cache/*/ | head -4) --json runs/bench/tune_priors.json
+	$(PY) -m eval.slam_bench --scenario endurance --out runs/bench/slam --quiet
 	@if [ -f assets/models/seg-cpu-small.pt ] && [ -d runs/data/train-v1 ]; then \
 	  $(PY) -m eval.priors_bench --data runs/data/train-v1 --weights assets/models/seg-cpu-small.pt \
 	    --seqs $$(ls -d runs/cache/*/ | head -4) --out runs/bench; \
