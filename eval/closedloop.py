@@ -105,7 +105,6 @@ def run_closed_loop(
             pol = Waypoints(env.action_limits, cruise, waypoints)
         else:
             pol = Track(env.action_limits, cruise, route)
-        T_launch = np.asarray(info["T_world_cam0"], float)  # map pose of the first camera
         n_steps = env.max_steps
         if progress:
             from tqdm import tqdm
@@ -114,7 +113,7 @@ def run_closed_loop(
         total_reward, terminated, truncated, k = 0.0, False, False, 0
         while not (terminated or truncated):
             est = live.last
-            A = T_launch @ inv_T(live.live.slam.X[0])  # SLAM world -> map, anchored at the launch pose
+            A = live.to_map()  # SLAM world -> map, anchored at the launch pose
             T_map_body = A @ est.T_world_cam0 @ inv_T(T_body_cam0)
             R, p = A[:3, :3], A[:3, 3]
             targets = [
@@ -127,7 +126,8 @@ def run_closed_loop(
             if bar is not None:
                 bar.update(1)
         seconds = time.perf_counter() - t0
-        localised = list(info["localised"])
+        seen = list(info["localised"])
+        localised = list(info["localised_estimates"])
     finally:
         if bar is not None:
             bar.close()
@@ -144,7 +144,8 @@ def run_closed_loop(
         "reward": total_reward,
         "terminated": bool(terminated),
         "truncated": bool(truncated),
-        "targets_localised": localised,
+        "targets_localised": localised,  # an estimate of the right class within 5 m of the truth
+        "targets_seen": seen,  # in view within range (the bare environment's reward)
         "waypoints": None if waypoints is None else np.asarray(waypoints).tolist(),
         "loop_steps_per_s": k / max(seconds, 1e-9),
         "perception_ms_per_frame": live.live.timing_ms(),

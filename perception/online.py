@@ -12,7 +12,10 @@ an online run and an offline run of the recording agree.
 
 :class:`PerceptionWrapper` adds the estimate to a Gymnasium environment's observation
 ("pose_estimate": T_world_cam0 4x4, "targets": up to ``max_targets`` rows [track id, class id,
-x, y, z, vx, vy, vz, moving, valid] in SLAM's world frame).
+x, y, z, vx, vy, vz, moving, valid] in SLAM's world frame) and rewards what perception achieved:
++1 for each true target the first time an estimate of the right class lies within
+``localise_m`` of its true position (estimates mapped into the map frame with the launch pose),
+plus the environment's collision penalty. ``info["localised_estimates"]`` lists those targets.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import numpy as np
 from perception.priors import DEFAULT_SEG_WEIGHTS, FramePriors, PriorsComputer, gt_detections, gyro_rotation
 from perception.slam.system import DynamicSLAM, FrameEstimate, SlamConfig
 from sim import format as fmt
+from sim.geometry import inv_T
 
 PRIORS_KINDS = ("learned", "gt")
 
@@ -136,11 +140,20 @@ class PerceptionWrapper(gym.Wrapper):
     priors="gt" needs the environment to record (``record=DIR``): that is where the
     ground-truth instances and flow come from."""
 
-    def __init__(self, env, priors: str = "learned", cfg: SlamConfig | None = None, max_targets: int = 16, **kw):
+    def __init__(
+        self,
+        env,
+        priors: str = "learned",
+        cfg: SlamConfig | None = None,
+        max_targets: int = 16,
+        localise_m: float = 5.0,
+        **kw,
+    ):
         from gymnasium import spaces
 
         super().__init__(env)
         self.priors, self.cfg, self.max_targets, self.kw = priors, cfg, max_targets, kw
+        self.localise_m = localise_m
         self.observation_space = spaces.Dict(
             {
                 **env.observation_space.spaces,
@@ -157,11 +170,35 @@ class PerceptionWrapper(gym.Wrapper):
         meta = base.sensor_meta()
         self.live = OnlinePerception(meta, self.cfg, self.priors, **self.kw)
         self._imu_hz = meta.imu_hz
-        return self._add(obs, info), info
+        self._launch = np.asarray(info["T_world_cam0"], float)
+        self.localised: set[int] = set()
+        obs = self._add(obs, info)
+        info["localised_estimates"] = []  # scored from the first step on: reset returns no reward
+        return obs, info
 
     def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return self._add(obs, info), reward, terminated, truncated, info
+        obs, _, terminated, truncated, info = self.env.step(action)
+        obs = self._add(obs, info)
+        reward = self._score(info) + float(info.get("collision_penalty", 0.0))
+        return obs, reward, terminated, truncated, info
+
+    def to_map(self) -> np.ndarray:
+        """SLAM world -> map frame (anchored at the launch pose, the first camera's)."""
+        return self._launch @ inv_T(self.live.slam.X[0])
+
+    def _score(self, info) -> float:
+        A = self.to_map()
+        new = 0
+        for t in self.last.targets:
+            p = A[:3, :3] @ np.asarray(t["position"]) + A[:3, 3]
+            for tid, g in info["targets"].items():
+                if tid in self.localised or g["class_id"] != t["class_id"]:
+                    continue
+                if np.linalg.norm(p - np.asarray(g["position"])) <= self.localise_m:
+                    self.localised.add(tid)
+                    new += 1
+        info["localised_estimates"] = sorted(self.localised)
+        return float(new)
 
     def _add(self, obs, info):
         imu = obs["imu"]

@@ -261,7 +261,8 @@ def cmd_run(a: argparse.Namespace) -> int:
     end = "terminated" if ep["terminated"] else "time limit"
     print(
         f"wrote {a.out} (+ {a.out}/sequence): {ep['steps']} steps ({end}), reward {ep['reward']:.1f}, "
-        f"{len(ep['targets_localised'])} targets localised, {r['frames_lost']} frames lost, "
+        f"{len(ep['targets_localised'])} targets localised ({len(ep['targets_seen'])} seen), "
+        f"{r['frames_lost']} frames lost, "
         f"{ep['loop_steps_per_s']:.2f} steps/s; score it: bfm eval --seq {a.out}/sequence --run {a.out}"
     )
     return 0

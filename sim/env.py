@@ -10,7 +10,9 @@ the IMU rate (a ground agent follows the terrain). Observation: Dict of the ster
 ("left", "right": uint8 (H, W, 3)) and "imu": float32 (N, 7) rows [t_s, wx, wy, wz, ax, ay, az]
 of the samples since the last step (specific force, IMU frame, with the scenario's noise).
 Reward: +1 for each target localised for the first time (seen in the left image with at least
-``min_pixels`` pixels within ``localise_range_m``), -10 on a collision. ``terminated`` on a
+``min_pixels`` pixels within ``localise_range_m``), -10 on a collision (also in
+``info["collision_penalty"]``). With perception in the loop, perception.online.PerceptionWrapper
+instead rewards targets whose *estimated* position lies within 5 m of the truth. ``terminated`` on a
 collision (within ``collision_m`` of a target or on leaving the map), ``truncated`` at the
 scenario's frame count (or ``max_steps``). ``info`` carries the ground truth: agent pose,
 target poses, velocities, which targets are localised. Seeding only through ``reset(seed=...)``.
@@ -163,7 +165,9 @@ class ReconEnv(gym.Env):
         if terminated:
             reward -= 10.0
         truncated = self._step >= self.max_steps
-        return obs, reward, terminated, truncated, self._info()
+        info = self._info()
+        info["collision_penalty"] = -10.0 if terminated else 0.0
+        return obs, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ internals
     def _motion(self) -> Motion:

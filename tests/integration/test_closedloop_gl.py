@@ -40,6 +40,8 @@ def test_run_writes_the_run_output_and_the_sequence(patrol):
     ep = r["closed_loop"]
     assert ep["policy"] == "patrol" and ep["steps"] == 12 and ep["truncated"] and not ep["terminated"]
     assert r["frames"] == 13 and r["sequence"] == str(patrol / "sequence")
+    # reward = targets localised by estimate (the right class within 5 m of the truth)
+    assert ep["reward"] == len(ep["targets_localised"]) and set(ep["targets_localised"]) <= set(range(1, 7))
     # the agent drove: about the scenario's 7 m/s for 1.2 s along its route
     T = seq.T_world_cam0
     assert 5.0 < np.linalg.norm(T[-1, :3, 3] - T[0, :3, 3]) < 11.0
@@ -105,6 +107,9 @@ def test_perception_wrapper_adds_the_estimate_to_the_observation(tmp_path):
         assert live.observation_space.contains(obs)
     valid = obs["targets"][obs["targets"][:, 9] == 1]
     assert len(valid) >= 1 and set(valid[:, 1].astype(int)) <= set(range(1, 9))
+    # GT priors: some estimate is within 5 m of its target, and the wrapper says which
+    _, reward, *_, info = live.step(np.array([0.4, 0.0], np.float32))
+    assert info["localised_estimates"] and set(info["localised_estimates"]) <= set(info["targets"])
     live.close()
 
 
