@@ -72,8 +72,8 @@ class SlamConfig:
     moving_share: float = 0.5
     # each moving target's SE(3) motion (eq. 5-6) as a velocity measurement of its filter: by
     # RANSAC + Kabsch per frame pair, or, with the window, from the window's e_mo / e_o terms.
-    # Measured velocity RMSE without the window: default 2.92 -> 2.26, convoy 4.33 -> 4.07, but
-    # urban 4.31 -> 7.35 m/s (occlusions corrupt the flow correspondences), hence opt-in
+    # Measured target velocity RMSE without the window: default 2.95 -> 2.14, convoy 4.33 -> 3.90,
+    # but urban 4.29 -> 4.53 m/s (occlusions corrupt the flow correspondences), hence opt-in
     object_motion: bool = False
     object_points: int = 24  # dynamic points per target and frame in the window (e_mo terms)
     # per-class offsets of the visible centre from the target's centre, learned on the training
@@ -83,8 +83,8 @@ class SlamConfig:
     imu_prior_sigma_deg: float = 0.3
     map_every: int = 5
     map_voxel_m: float = 0.25  # one static map point per voxel of this size
-    # GTSAM sliding window: measured it helps far-range views (air-threat ATE 1.04 -> 0.36 m) but
-    # not yet near ones (default 0.023 -> 0.041 m), so it is opt-in until it carries marginals and IMU
+    # GTSAM sliding window: measured it helps far-range views (air-threat ATE 0.69 -> 0.42 m, 0.18 m
+    # with --imu tight) but not near ones (default 0.023 -> 0.034 m; README), so it is opt-in
     backend: str = "none"  # none | window
     window: int = 15
     seed: int = 0
@@ -289,15 +289,9 @@ class DynamicSLAM:
                 "velocity": [float(x) for x in r[7:10]],
                 "moving": bool(r[10]),
             }
-            for r in self._rows_of(k)
+            for r in self.rows.last(k)
         ]
         return FrameEstimate(k, self.t_ns[k], self.X[k], k in self.lost, targets)
-
-    def _rows_of(self, k: int) -> list[list]:
-        out = []
-        for r in self.rows.last(k):
-            out.append(r)
-        return out
 
     def _track(self, k: int, prev: dict, feats: fe.Features) -> np.ndarray:
         cfg = self.cfg
