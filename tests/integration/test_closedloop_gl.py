@@ -150,3 +150,21 @@ def test_run_publishes_the_live_feed(tmp_path):
     )
     t.join(20)
     assert lines and [m["frame"] for m in lines] == list(range(lines[0]["frame"], 9))
+
+
+def test_waypoints_policy_heads_for_its_point(tmp_path):
+    from eval.closedloop import run_closed_loop
+    from sim.policies import heading
+
+    out = tmp_path / "wp"
+    r = run_closed_loop("default", "waypoints", out, 6, priors="gt", size=(320, 240), progress=False,
+                        waypoints=np.array([[0.0, 0.0]]))  # fmt: skip
+    assert r["closed_loop"]["waypoints"] == [[0.0, 0.0]]
+    T = fmt.Sequence(out / "sequence").T_world_body
+
+    def off_bearing(Tk):  # how far the heading is from the bearing to the point (rad)
+        b = np.arctan2(-Tk[1, 3], -Tk[0, 3])
+        return abs((b - heading(Tk) + np.pi) % (2 * np.pi) - np.pi)
+
+    closer = np.linalg.norm(T[-1, :2, 3]) < np.linalg.norm(T[0, :2, 3])
+    assert closer or off_bearing(T[-1]) < off_bearing(T[0])
