@@ -27,6 +27,10 @@ def card(run: Path, scores: Path, weights: Path, data: Path | None = None) -> st
         secs += (r["step"] - prev) * cfg["batch"] / max(r["images_per_s"], 1e-9)
         prev = r["step"]
     steps = log[-1]["step"] if log else 0
+    # a resume with more --steps stretches the cosine schedule: the learning rate jumps back up
+    restarts = [
+        b["step"] for a, b in zip(log, log[1:], strict=False) if b["step"] > cfg["warmup"] and b["lr"] > a["lr"] * 1.5
+    ]
     seeds = ""
     if data is not None and (data / "dataset.json").exists():
         d = json.loads((data / "dataset.json").read_text())
@@ -41,7 +45,9 @@ def card(run: Path, scores: Path, weights: Path, data: Path | None = None) -> st
         f"--batch {cfg['batch']}` (resumed several times with `--resume`; the last `--steps` is what counts)",
         f"- Data: {seeds or cfg['data']} (scenario `train`: random units of Table 1, the four sampling strategies)",
         f"- Steps: {steps} of batch {cfg['batch']} ({steps * cfg['batch']} images seen), AdamW lr {cfg['lr']}, "
-        f"warm-up {cfg['warmup']}, cosine decay; last logged loss {log[-1]['loss'] if log else float('nan'):.3f}",
+        f"warm-up {cfg['warmup']}, cosine decay"
+        + (f" (warm restarts at steps {', '.join(map(str, restarts))}: resumed with more --steps)" if restarts else "")
+        + f"; last logged loss {log[-1]['loss'] if log else float('nan'):.3f}",
         f"- Wall time of the training steps: {secs / 60:.0f} min on {platform.machine()}, "
         f"{__import__('os').cpu_count()} CPU cores, no GPU (shared with other work)",
         "- Weights: fp16 state dict with the preset (`perception.segmentation.infer.load_weights`)",
