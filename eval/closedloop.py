@@ -16,7 +16,6 @@ trajectory there with the launch pose (the one fix an operator has at the start,
 
 from __future__ import annotations
 
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -27,25 +26,6 @@ from perception.slam.system import SlamConfig
 from sim.geometry import inv_T
 
 RUN_ENTRIES = {"trajectory.tum", "targets.csv", "map.ply", "run.json", "sequence"}
-
-
-def prepare_run_dir(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"{out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()):
-        entries = {p.name for p in out.iterdir()}
-        if not overwrite:
-            raise ValueError(f"{out} already holds a run; pass --overwrite to replace it, or choose another --out")
-        foreign = sorted(entries - RUN_ENTRIES)
-        if foreign:
-            raise ValueError(
-                f"{out} holds files that are not part of a closed-loop run ({', '.join(foreign[:5])}); "
-                "--overwrite only replaces runs: choose another --out"
-            )
-        for name in entries:
-            p = out / name
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
-    out.mkdir(parents=True, exist_ok=True)
 
 
 def run_closed_loop(
@@ -67,6 +47,7 @@ def run_closed_loop(
     from perception.online import PerceptionWrapper
     from perception.priors import DEFAULT_SEG_WEIGHTS
     from sim.env import ReconEnv
+    from sim.generate import prepare_output
     from sim.policies import POLICIES, Patrol, Track, Waypoints
 
     if policy not in POLICIES:
@@ -78,7 +59,7 @@ def run_closed_loop(
     cfg = (cfg or SlamConfig()).resolved()
     out = Path(out)
     env = ReconEnv(scenario, size=size, max_steps=steps, record=None)  # a bad scenario fails before any write
-    prepare_run_dir(out, overwrite)
+    prepare_output(out, overwrite, RUN_ENTRIES, "closed-loop run")
     env.record = str(out / "sequence")
     server = None
     if feed:

@@ -54,8 +54,9 @@ class Summary:
         )
 
 
-def prepare_output(out: Path, overwrite: bool) -> None:
-    """Refuse a folder that holds data unless overwrite; with overwrite remove only sequence files."""
+def prepare_output(out: Path, overwrite: bool, allowed: set[str] = SEQUENCE_ENTRIES, kind: str = "sequence") -> None:
+    """Refuse a folder that holds data unless overwrite; with overwrite remove only the entries
+    a ``kind`` folder may hold (``allowed``), and refuse a folder holding anything else."""
     if out.exists() and not out.is_dir():
         raise OutputError(f"{out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
@@ -63,13 +64,13 @@ def prepare_output(out: Path, overwrite: bool) -> None:
         if not overwrite:
             raise OutputError(
                 f"{out} already holds data ({', '.join(sorted(entries)[:5])}); "
-                "pass --overwrite to replace a sequence there, or choose another --out"
+                f"pass --overwrite to replace a {kind} there, or choose another --out"
             )
-        foreign = sorted(entries - SEQUENCE_ENTRIES)
+        foreign = sorted(entries - allowed)
         if foreign:
             raise OutputError(
-                f"{out} holds files that are not part of a sequence ({', '.join(foreign[:5])}); "
-                "--overwrite only replaces sequences: choose another --out"
+                f"{out} holds files that are not part of a {kind} ({', '.join(foreign[:5])}); "
+                f"--overwrite only replaces a {kind}: choose another --out"
             )
         for name in entries:
             p = out / name
