@@ -16,6 +16,7 @@ trajectory there with the launch pose (the one fix an operator has at the start,
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -136,6 +137,4 @@ def run_closed_loop(
         r,
         {"sequence": str(out / "sequence"), "priors": priors if cfg.mode == "full" else None, "closed_loop": episode},
     )
-    import json
-
     return json.loads((out / "run.json").read_text())
