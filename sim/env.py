@@ -21,7 +21,7 @@ stands still before the episode).
 
 ``record=DIR`` writes the episode in the sequence format (sim.format, the layout of `bfm
 generate`: images, depth, instances, GT flow, objects, COCO, the IMU the agent received) as it
-runs; it is complete once the environment is closed or reset. One episode per folder: a second
+runs; it is complete once the environment is closed. One episode per folder: a second
 ``reset`` of a recording environment is refused. ``info["instance"]`` (uint16 tags of the left
 image) and ``info["gt_flow_prev"]`` (GT flow from the previous frame to this one, or None) then
 carry the ground-truth perception, e.g. for SLAM on ground-truth priors in the loop.
