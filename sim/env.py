@@ -226,7 +226,8 @@ class ReconEnv(gym.Env):
                 t_ns, snap.T_world_body[0], body_T, left, right, geom, depth, targets
             )
             self._instance = inst
-        inst = np.where(geom >= 0, self._comp.geom_instance[np.maximum(geom, 0)], 0)
+        else:
+            inst = np.where(geom >= 0, self._comp.geom_instance[np.maximum(geom, 0)], 0)
         ids, counts = np.unique(inst[inst > 0], return_counts=True)
         self._last = left
         return {"left": left, "right": right, "imu": imu}, dict(zip(ids.tolist(), counts.tolist(), strict=True))
