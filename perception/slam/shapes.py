@@ -2,17 +2,26 @@
 generated data.
 
 A target's centre (objects.csv: the centre of its bounding box at rest) is not the centre of its
-visible points: a tank's gun overhangs its hull, a parked launcher raises its rack, a
-helicopter's tail boom is thin. ``centroid`` (objects.py) gives the centre of the visible points
-pushed back by half the class's depth; this module learns, per class, the mean remaining offset
-in the target's own frame (x forward, y left, z up) from sequences with ground truth, and applies
-it: the vertical part always, the horizontal part where the target's heading is known (a moving
-ground vehicle drives forward, along its velocity).
+visible points: a tank's gun overhangs its hull, a parked launcher raises its rack, a long
+vehicle seen end-on shows only its front. ``centroid`` (objects.py) gives the centre of the
+visible points pushed back by half the class's depth; this module learns, per class, what is left:
+
+- ``azimuth_offsets_m``: the median offset in the target's own frame (x forward, y left, z up) per
+  bin of the direction the camera sees it from (8 bins of 45 deg of azimuth in the target frame,
+  0 = seen from the front). Used when the heading is known: a moving ground vehicle drives
+  forward, along its velocity.
+- ``view_offset_m``: the median offset in the viewing frame (along the horizontal viewing ray,
+  across it to the left, up), over all headings. Used when the heading is not known (a parked
+  target): it holds the part of the offset that does not depend on the heading, mostly the
+  depth of the target beyond half its typical depth.
+- ``offset_m``: the median target-frame offset over all views (older files hold only this).
 
     python -m perception.slam.shapes --data runs/data/train-v1 --out assets/models/target_offsets.json
 
-Learning uses the ground-truth depth, masks and poses of the *training* split only (the offset is
-a property of shape and visibility, not of stereo noise), so benchmarks on other seeds stay fair.
+Learning uses the *training* split only, so benchmarks on other seeds stay fair. By default the
+centre estimates come from the depth SLAM itself uses (SGM with the per-mask disparity plane of
+perception/stereo/refine.py) with ground-truth masks, so that the offsets also absorb what that
+depth does to the visible box; ``--depth gt`` learns from ground-truth depth instead.
 """
 
 from __future__ import annotations
@@ -30,35 +39,100 @@ from sim.geometry import quat_to_rot
 
 DEFAULT_OFFSETS = Path(__file__).resolve().parents[2] / "assets" / "models" / "target_offsets.json"
 GROUND_CLASSES = {1, 2, 3, 6, 7, 8}  # they drive forward: heading = direction of the velocity
+AZIMUTH_BINS = 8
+MIN_BIN_SAMPLES = 8
 
 
-def load_offsets(path: str | Path | None = DEFAULT_OFFSETS) -> dict[int, np.ndarray]:
-    """{class id: offset (3,) in the target frame, m}; empty when the file is absent."""
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def view_azimuth(R_world_obj: np.ndarray, centre: np.ndarray, cam: np.ndarray) -> float:
+    """Azimuth (rad, in the target's frame) of the direction from the target to the camera."""
+    v = R_world_obj.T @ (cam - centre)
+    return float(np.arctan2(v[1], v[0]))
+
+
+def view_frame(centre: np.ndarray, cam: np.ndarray) -> np.ndarray:
+    """Rows: the horizontal unit viewing ray (camera -> target), its left normal, up."""
+    r = centre - cam
+    r = np.array([r[0], r[1], 0.0])
+    n = np.linalg.norm(r)
+    r = r / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
+    return np.array([r, [-r[1], r[0], 0.0], [0.0, 0.0, 1.0]])
+
+
+def _bin_weights(az: float) -> tuple[int, int, float]:
+    """The two azimuth bins around az and the weight of the second (linear interpolation)."""
+    x = (az % (2 * np.pi)) / (2 * np.pi / AZIMUTH_BINS)
+    i = int(np.floor(x)) % AZIMUTH_BINS
+    return i, (i + 1) % AZIMUTH_BINS, float(x - np.floor(x))
+
+
+def load_offsets(path: str | Path | None = DEFAULT_OFFSETS) -> dict[int, dict]:
+    """{class id: {"offset": (3,), "view": (3,) or None, "azimuth": (8, 3) or None}} (metres);
+    empty when the file is absent."""
     if path is None or not Path(path).exists():
         return {}
     blob = json.loads(Path(path).read_text())
-    return {int(k): np.array(v["offset_m"], float) for k, v in blob["classes"].items()}
-
-
-def corrected_centre(c: np.ndarray, class_id: int, offsets: dict, velocity: np.ndarray | None) -> np.ndarray:
-    """The centre estimate c minus the class's learned offset: z always, x/y when the heading is
-    known from a velocity of at least 1 m/s (ground vehicles only)."""
-    off = offsets.get(int(class_id))
-    if off is None:
-        return c
-    out = c.copy()
-    out[2] -= off[2]
-    if velocity is not None and class_id in GROUND_CLASSES and np.hypot(velocity[0], velocity[1]) >= 1.0:
-        yaw = np.arctan2(velocity[1], velocity[0])
-        cy, sy = np.cos(yaw), np.sin(yaw)
-        out[0] -= cy * off[0] - sy * off[1]
-        out[1] -= sy * off[0] + cy * off[1]
+    out = {}
+    for k, v in blob["classes"].items():
+        off = np.array(v["offset_m"], float)
+        az = v.get("azimuth_offsets_m")
+        out[int(k)] = {
+            "offset": off,
+            "view": np.array(v["view_offset_m"], float) if v.get("view_offset_m") is not None else None,
+            "azimuth": np.array([off if a is None else a for a in az], float) if az is not None else None,
+        }
     return out
 
 
-def learn_offsets(seq_dirs: list[Path], frame_step: int = 4, min_pixels: int = 300, progress: bool = True) -> dict:
-    """Mean and spread of R_obj^T (centroid - centre) per class over the given sequences."""
-    per: dict[int, list[np.ndarray]] = {}
+def corrected_centre(
+    c: np.ndarray, class_id: int, offsets: dict, velocity: np.ndarray | None, cam: np.ndarray | None = None
+) -> np.ndarray:
+    """The centre estimate c minus the class's learned offset. With a known heading (a ground
+    vehicle's velocity of at least 1 m/s) the target-frame offset of the view's azimuth (or of all
+    views); without one the view-frame offset (needs ``cam``, the camera position) or else the
+    vertical part of the target-frame offset only."""
+    off = offsets.get(int(class_id))
+    if off is None:
+        return c
+    if not isinstance(off, dict):  # a bare target-frame offset
+        off = {"offset": np.asarray(off, float), "view": None, "azimuth": None}
+    moving = velocity is not None and class_id in GROUND_CLASSES and np.hypot(velocity[0], velocity[1]) >= 1.0
+    if moving:
+        R = _rot_z(float(np.arctan2(velocity[1], velocity[0])))
+        o = off["offset"]
+        if off["azimuth"] is not None and cam is not None:
+            i, j, w = _bin_weights(view_azimuth(R, c, cam))
+            o = (1 - w) * off["azimuth"][i] + w * off["azimuth"][j]
+        return c - R @ o
+    if off["view"] is not None and cam is not None:
+        return c - view_frame(c, cam).T @ off["view"]
+    out = c.copy()
+    out[2] -= off["offset"][2]
+    return out
+
+
+def _stereo_depth(seq, f: int, masks: dict, sgm) -> np.ndarray:
+    from perception.stereo.refine import refine_mask_depth
+
+    left, right = seq.rgb(f, 0), seq.rgb(f, 1)
+    depth = sgm(left, right)
+    return refine_mask_depth(depth, left, right, masks, seq.meta.K[0, 0] * seq.meta.baseline_m)[0]
+
+
+def learn_offsets(
+    seq_dirs: list[Path], frame_step: int = 4, min_pixels: int = 300, progress: bool = True, depth: str = "stereo"
+) -> dict:
+    """Per class: the median offset of ``centroid`` from the true centre in the target frame (all
+    views and per view azimuth bin) and in the viewing frame; ``depth``: stereo | gt."""
+    from perception.stereo.sgm import SGMStereo
+
+    if depth not in ("stereo", "gt"):
+        raise ValueError(f"depth must be stereo or gt, got {depth!r}")
+    per: dict[int, list[tuple]] = {}
     it = seq_dirs
     if progress:
         from tqdm import tqdm
@@ -69,28 +143,43 @@ def learn_offsets(seq_dirs: list[Path], frame_step: int = 4, min_pixels: int = 3
         obj = seq.objects()
         T = seq.T_world_cam0
         cls = seq.meta.class_of
+        sgm = SGMStereo(seq.meta.K[0, 0], seq.meta.baseline_m)
         for f in range(0, seq.n, frame_step):
             rows = np.flatnonzero((obj["frame"] == f) & (obj["pixels"] >= min_pixels))
             if not len(rows):
                 continue
-            inst, depth = seq.instance(f), seq.depth_m(f)
+            inst = seq.instance(f)
+            masks = {int(obj["instance_id"][k]): inst == int(obj["instance_id"][k]) for k in rows}
+            d = seq.depth_m(f) if depth == "gt" else _stereo_depth(seq, f, masks, sgm)
+            cam = T[f][:3, 3]
             for k in rows:
                 iid = int(obj["instance_id"][k])
-                c = centroid(inst == iid, depth, seq.meta.K, T[f], cls[iid])
+                c = centroid(masks[iid], d, seq.meta.K, T[f], cls[iid])
                 if c is None:
                     continue
                 P = np.array([obj["x"][k], obj["y"][k], obj["z"][k]])
                 R = quat_to_rot(np.array([obj["qw"][k], obj["qx"][k], obj["qy"][k], obj["qz"][k]]))
-                per.setdefault(cls[iid], []).append(R.T @ (c - P))
+                az = view_azimuth(R, P, cam)
+                per.setdefault(cls[iid], []).append((R.T @ (c - P), view_frame(P, cam) @ (c - P), az))
     out = {}
     for c, v in sorted(per.items()):
-        a = np.array(v)
-        med = np.median(a, axis=0)  # robust to occluded views
+        tgt = np.array([x[0] for x in v])
+        view = np.array([x[1] for x in v])
+        az = np.array([x[2] for x in v])
+        bins = np.floor((az % (2 * np.pi)) / (2 * np.pi / AZIMUTH_BINS) + 0.5).astype(int) % AZIMUTH_BINS
+        by_bin = []
+        for b in range(AZIMUTH_BINS):  # bin b is centred on azimuth b * 45 deg
+            sel = bins == b
+            enough = sel.sum() >= MIN_BIN_SAMPLES
+            by_bin.append([round(float(x), 3) for x in np.median(tgt[sel], 0)] if enough else None)
         out[str(c)] = {
             "name": fmt.CLASSES.get(c, str(c)),
-            "offset_m": [round(float(x), 3) for x in med],
-            "spread_m": [round(float(x), 3) for x in a.std(axis=0)],
-            "samples": int(len(a)),
+            "offset_m": [round(float(x), 3) for x in np.median(tgt, 0)],  # median: robust to occluded views
+            "spread_m": [round(float(x), 3) for x in tgt.std(0)],
+            "view_offset_m": [round(float(x), 3) for x in np.median(view, 0)],
+            "view_spread_m": [round(float(x), 3) for x in view.std(0)],
+            "azimuth_offsets_m": by_bin,
+            "samples": int(len(tgt)),
         }
     return out
 
@@ -101,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(DEFAULT_OFFSETS))
     p.add_argument("--sequences", type=int, default=0, help="use only the first N training sequences (0 = all)")
     p.add_argument("--frame-step", type=int, default=4)
+    p.add_argument("--depth", choices=("stereo", "gt"), default="stereo", help="depth the centres are measured on")
     a = p.parse_args(argv)
     seqs = sorted(d for d in (Path(a.data) / "train").iterdir() if (d / "meta.json").exists())
     if not seqs:
@@ -108,10 +198,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if a.sequences:
         seqs = seqs[: a.sequences]
-    classes = learn_offsets(seqs, a.frame_step)
+    classes = learn_offsets(seqs, a.frame_step, depth=a.depth)
     blob = {
         "what": "median offset of the visible-point centre (perception.slam.objects.centroid) from the target's "
-        "centre, in the target frame (x forward, y left, z up), per class",
+        "centre per class: in the target frame (x forward, y left, z up) over all views and per bin of view "
+        "azimuth (bin b centred on b*45 deg, 0 = seen from the front), and in the viewing frame (along the "
+        "horizontal ray, left, up)",
+        "depth": a.depth,
         "command": "python -m perception.slam.shapes " + " ".join(argv if argv is not None else sys.argv[1:]),
         "data": str(a.data),
         "sequences": [s.name for s in seqs],

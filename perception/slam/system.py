@@ -52,6 +52,7 @@ from perception.slam.objects import (
     scene_flow_points,
 )
 from perception.slam.shapes import DEFAULT_OFFSETS, corrected_centre, load_offsets
+from perception.stereo.refine import refine_mask_depth
 from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
 from sim.geometry import inv_T
@@ -76,6 +77,9 @@ class SlamConfig:
     # but urban 4.29 -> 4.53 m/s (occlusions corrupt the flow correspondences), hence opt-in
     object_motion: bool = False
     object_points: int = 24  # dynamic points per target and frame in the window (e_mo terms)
+    # targets' depth from one disparity plane fitted to each whole mask (perception/stereo/refine.py)
+    # instead of SGM's per-pixel depth: median depth error inside GT masks on convoy 2.06 -> 0.41 m
+    object_stereo: bool = True
     # per-class offsets of the visible centre from the target's centre, learned on the training
     # split (perception/slam/shapes.py); "" = none
     class_offsets: str = str(DEFAULT_OFFSETS)
@@ -152,6 +156,7 @@ class DynamicSLAM:
         self.pims: list = []
         self.init_start = 0
         self.assoc: dict[int, dict] = {}  # frame -> {tag: Track} of the last two frames
+        self._refined: set[int] = set()  # tags of this frame whose depth is the refined mask disparity
         self.next_landmark = 0
         self.window = None
         if self.cfg.backend == "window":
@@ -260,7 +265,14 @@ class DynamicSLAM:
             self._imu_update(k)
         t = self._tic()
         if labels is not None and pri is not None:
-            self._objects(k, pri, labels, depth, prev)
+            odepth, self._refined = depth, set()
+            if cfg.object_stereo:
+                masks = {int(d["id"]): labels == int(d["id"]) for d in pri.detections}
+                odepth, self._refined = refine_mask_depth(
+                    depth, left, right, {i: m for i, m in masks.items() if m.any()}, self.K[0, 0] * self.meta.baseline_m
+                )
+            self._objects(k, pri, labels, odepth, prev)
+            depth = odepth  # the next frame's scene flow starts from the targets' refined depth
             if self.window is not None and cfg.object_motion:
                 self._window_objects(k, prev, feats)
         self._toc("objects", t)
@@ -508,8 +520,11 @@ class DynamicSLAM:
             moving = int(sum(tests[-3:]) * 2 > len(tests[-3:])) if tests else 0
             if self.offsets:
                 vel = track.filter.velocity if (track.filter is not None and moving) else None
-                c = corrected_centre(c, track.class_id, self.offsets, vel)
-            sigma = position_sigma_m(float(np.linalg.norm(c - self.X[-1][:3, 3])), self.K[0, 0], self.meta.baseline_m)
+                c = corrected_centre(c, track.class_id, self.offsets, vel, self.X[-1][:3, 3])
+            sigma = position_sigma_m(
+                float(np.linalg.norm(c - self.X[-1][:3, 3])), self.K[0, 0], self.meta.baseline_m,
+                disparity_sigma_px=0.08 if tag in self._refined else 0.25,
+            )  # fmt: skip
             if track.filter is None:
                 track.filter = CVFilter(c, sigma)
             track.filter.update(t_s, c, sigma, bool(moving) if tests else None)

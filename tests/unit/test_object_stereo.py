@@ -1,0 +1,81 @@
+"""Object-level stereo (perception/stereo/refine.py) against synthetic pairs of known disparity."""
+
+import cv2
+import numpy as np
+
+from perception.stereo.refine import ObjectStereo, refine_mask_depth
+from perception.stereo.sgm import SGMStereo
+
+
+def _texture(h, w, seed, blur=1.5):
+    rng = np.random.default_rng(seed)
+    t = rng.uniform(0, 255, (h, w)).astype(np.float32)
+    return cv2.GaussianBlur(t, (0, 0), blur)
+
+
+def _pair(d_obj, tilt_per_100px=0.0, size=(120, 160), box=(40, 80, 50, 110), d_bg=1.2):
+    """Left/right grey images: a textured background at disparity d_bg and a textured object
+    (rows y0:y1, columns x0:x1 of the left image) whose disparity is d_obj + tilt (u - u_c) / 100.
+    A left pixel u shows in the right image at u - d(u); nearer surfaces hide farther ones."""
+    H, W = size
+    bg, ob = _texture(H, W + 40, 1), _texture(H, W + 40, 2)
+    y0, y1, x0, x1 = box
+    uc = 0.5 * (x0 + x1 - 1)
+    mask = np.zeros((H, W), bool)
+    mask[y0:y1, x0:x1] = True
+    cols = np.arange(W, dtype=float)
+    field = d_obj + tilt_per_100px * (cols - uc) / 100.0
+    left = np.where(mask, ob[:, :W], bg[:, :W])
+    right = np.empty((H, W), np.float32)
+    u_obj = np.arange(x0, x1, dtype=float)
+    x_obj = u_obj - field[x0:x1]  # where the object's columns land in the right image
+    for y in range(H):
+        right[y] = np.interp(cols + d_bg, np.arange(W + 40), bg[y])  # background everywhere
+        if y0 <= y < y1:
+            cover = (cols >= x_obj[0]) & (cols <= x_obj[-1])
+            u = np.interp(cols[cover], x_obj, u_obj)  # invert x = u - d(u)
+            right[y, cover] = np.interp(u, np.arange(W + 40), ob[y])
+    return left.astype(np.float32), right, mask, np.broadcast_to(field, (H, W))
+
+
+def test_constant_disparity_recovered_to_a_hundredth_of_a_pixel():
+    for d in (2.37, 3.81, 6.05):
+        left, right, mask, _ = _pair(d)
+        ost = ObjectStereo(left, right)
+        est = ost.disparity(mask, d0=np.floor(d))  # start as SGM would: locked to an integer
+        assert est is not None
+        assert abs(np.median(est) - d) < 0.01, (d, np.median(est))
+
+
+def test_tilted_object_plane_recovered():
+    left, right, mask, field = _pair(4.2, tilt_per_100px=0.6)
+    est = ObjectStereo(left, right).disparity(mask, d0=4.0)
+    assert est is not None
+    assert np.abs(est - field[mask]).max() < 0.03
+
+
+def test_refined_depth_beats_sgm_inside_the_mask_and_leaves_the_rest():
+    left, right, mask, _ = _pair(3.3, size=(160, 240), box=(50, 110, 80, 170))
+    fb = 381.0 * 0.4
+    rgb_l = np.repeat(np.clip(left, 0, 255).astype(np.uint8)[..., None], 3, 2)
+    rgb_r = np.repeat(np.clip(right, 0, 255).astype(np.uint8)[..., None], 3, 2)
+    depth = SGMStereo(381.0, 0.4)(rgb_l, rgb_r)
+    refined, done = refine_mask_depth(depth, rgb_l, rgb_r, {7: mask}, fb)
+    assert done == {7}
+    truth = fb / 3.3
+    inner = mask & (depth > 0)
+    assert abs(np.median(refined[inner]) - truth) < 0.2  # 46 m: 0.2 m is 0.015 px
+    assert abs(np.median(refined[inner]) - truth) < abs(np.median(depth[inner]) - truth)
+    assert np.array_equal(refined[~mask], depth[~mask])
+
+
+def test_textureless_or_tiny_masks_are_refused():
+    H, W = 80, 120
+    flat = np.full((H, W), 90.0, np.float32)
+    mask = np.zeros((H, W), bool)
+    mask[20:60, 30:90] = True
+    assert ObjectStereo(flat, flat).disparity(mask, 3.0) is None
+    tiny = np.zeros((H, W), bool)
+    tiny[10:12, 10:13] = True
+    left, right, _, _ = _pair(3.0, size=(H, W), box=(20, 60, 30, 90))
+    assert ObjectStereo(left, right).disparity(tiny, 3.0) is None
