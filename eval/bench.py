@@ -117,16 +117,17 @@ def run_bench(
                 "targets": _clean(e["targets"]),
                 "timing": e["timing"],
                 "T_gt_est": e["T_gt_est"],
+                "T_gt_est_targets": e["T_gt_est_targets"],
             }
             if v in ("full (GT priors)", "full (learned priors)", "static baseline"):
-                runs_for_plot[v] = (fmt.Run(rd), np.array(e["T_gt_est"]))
+                runs_for_plot[v] = (fmt.Run(rd), np.array(e["T_gt_est"]), np.array(e["T_gt_est_targets"]))
         if orbslam3:
             entry["runs"]["ORB-SLAM3 stereo"] = _orbslam3(seq_dir, out / "runs" / seq_dir.name / "orbslam3", vocabulary)
         stem = seq_dir.name
         if runs_for_plot:
-            report.trajectory_plot(seq, runs_for_plot, out / f"trajectory_{stem}.png")
+            report.trajectory_plot(seq, {k: v[:2] for k, v in runs_for_plot.items()}, out / f"trajectory_{stem}.png")
             best = "full (GT priors)" if "full (GT priors)" in runs_for_plot else next(iter(runs_for_plot))
-            run, A = runs_for_plot[best]
+            run, _, A = runs_for_plot[best]  # targets and map: the alignment that uses the orientations
             tracks = [t for t in entry["runs"][best]["targets"]["tracks"] if t.get("rmse_m") is not None]
             if tracks:
                 longest = max(tracks, key=lambda t: (t.get("length_m") or 0, t["rows"]))

@@ -85,14 +85,15 @@ def score_run(seq: fmt.Sequence, run: fmt.Run) -> dict:
     lost = np.array([frame_of[int(t)] in lost_frames for t in run.t_ns])
     agent = agent_scores(seq.t_ns, seq.T_world_cam0, run.t_ns, run.T_world_cam0, lost)
     T_gt_est = agent.pop("T_gt_est")
+    T_targets = agent.pop("T_gt_est_pose")  # targets: the alignment that also uses the orientations
     errors = agent.pop("errors_m")
     agent.pop("t_ns")
     agent["ate_errors_m"] = errors.tolist()
     est = run.targets()
     if len(est["frame"]) and (est["frame"].max() >= seq.n or est["frame"].min() < 0):
         raise EvalError(f"{run.root / 'targets.csv'}: frames outside 0..{seq.n - 1}")
-    targets = target_scores(seq.objects(), est, T_gt_est)
-    return {"agent": agent, "targets": targets, "T_gt_est": T_gt_est.tolist()}
+    targets = target_scores(seq.objects(), est, T_targets)
+    return {"agent": agent, "targets": targets, "T_gt_est": T_gt_est.tolist(), "T_gt_est_targets": T_targets.tolist()}
 
 
 def evaluate(seq_dir: str | Path, run_dir: str | Path | None = None, priors: str | None = None) -> dict:

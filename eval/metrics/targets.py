@@ -2,7 +2,10 @@
 moving/static accuracy, and multi-object tracking scores (MOTA, IDF1 via motmetrics).
 
 Estimated positions and velocities are first mapped into the GT world with the alignment of the
-agent trajectory (``T_gt_est``: the estimator's world frame is its own). Per frame, estimates are
+agent trajectory (``T_gt_est``: the estimator's world frame is its own). `bfm eval` passes the
+alignment from the agent's positions and orientations (eval.metrics.trajectory.pose_alignment):
+with positions only, the rotation about a straight path is free and a degree of it moves a
+target 60 m away by a metre, which is the evaluation's error, not the estimator's. Per frame, estimates are
 matched to the GT targets visible in cam0 (``pixels`` >= ``min_pixels``) by the Hungarian
 algorithm on 3D distance, gated at ``gate_m``. Each track is then associated with the GT instance
 it was matched to most often; position / velocity errors of a track's rows are measured against

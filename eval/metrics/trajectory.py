@@ -54,6 +54,22 @@ def ate(T_gt: np.ndarray, T_est: np.ndarray) -> dict:
     }
 
 
+def pose_alignment(T_gt: np.ndarray, T_est: np.ndarray, lever_m: float = 10.0) -> np.ndarray:
+    """T_gtworld_estworld (4x4) from positions *and* orientations: Umeyama on each camera centre
+    plus three points ``lever_m`` along its axes. Position-only alignment (``ate``) leaves the
+    rotation about a straight path free (the positions are collinear), and a 1 deg error there
+    moves a target 60 m away by a metre; the camera axes pin it. Used to map targets into the GT
+    world; the ATE keeps the standard position-only alignment."""
+    pts_gt, pts_est = [T_gt[:, :3, 3]], [T_est[:, :3, 3]]
+    for axis in range(3):
+        pts_gt.append(T_gt[:, :3, 3] + lever_m * T_gt[:, :3, axis])
+        pts_est.append(T_est[:, :3, 3] + lever_m * T_est[:, :3, axis])
+    R, t = umeyama(np.concatenate(pts_est), np.concatenate(pts_gt))
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = R, t
+    return A
+
+
 def rpe(T_gt: np.ndarray, T_est: np.ndarray, delta: int = 1) -> dict:
     """Relative pose error over steps of ``delta`` frames: RMSE of the translation (m) and
     rotation (deg) of (dT_gt^-1 dT_est) per step, and the drift per metre travelled (sum of the
@@ -85,6 +101,7 @@ def agent_scores(
         )
     a = ate(T_gt[ig], T_est[ie])
     r = rpe(T_gt[ig], T_est[ie])
+    A_pose = pose_alignment(T_gt[ig], T_est[ie])
     frames_lost = int(len(t_gt) - len(ig)) + (int(np.sum(lost[ie])) if lost is not None else 0)
     return {
         "ate_rmse_m": a["ate_rmse_m"],
@@ -95,6 +112,7 @@ def agent_scores(
         "frames_scored": int(len(ig)),
         "path_length_m": path_length(T_gt),
         "T_gt_est": a["T_gt_est"],
+        "T_gt_est_pose": A_pose,
         "errors_m": a["errors_m"],
         "t_ns": t_gt[ig],
     }

@@ -183,9 +183,11 @@ class CVFilter:
         self.P = np.diag([sigma0**2] * 3 + [25.0] * 3)
         self.q = accel_sigma**2
         self.t = None
+        self.predicted = None  # (F, x, P) of the last prediction, for the smoother
 
     def update(self, t: float, z: np.ndarray, sigma: float, moving: bool | None) -> None:
         """moving: the moving test's verdict (None = not tested yet: the velocity stays free)."""
+        self.predicted = None
         if self.t is not None:
             dt = max(t - self.t, 1e-6)
             F = np.eye(6)
@@ -193,6 +195,7 @@ class CVFilter:
             G = np.vstack([np.eye(3) * 0.5 * dt * dt, np.eye(3) * dt])
             self.x = F @ self.x
             self.P = F @ self.P @ F.T + G @ G.T * self.q
+            self.predicted = (F, self.x.copy(), self.P.copy())
         self.t = t
         if moving and not getattr(self, "_was_moving", True):  # it started to move: free the velocity
             self.P[3:, 3:] = np.eye(3) * 25.0
@@ -229,6 +232,70 @@ class CVFilter:
     @property
     def velocity(self) -> np.ndarray:
         return self.x[3:].copy()
+
+
+class LagSmoother:
+    """Fixed-lag Rauch-Tung-Striebel smoothing of the tracks' Kalman filters for the global map.
+
+    After each frame's filter updates, ``add`` the track's state; an estimate is final once
+    ``lag`` newer states of its track exist (or at ``flush``), and comes back as (row, state):
+    the filtered state corrected backwards by the later measurements,
+    x_s(k) = x(k) + C(k) (x_s(k+1) - x_pred(k+1)), C(k) = P(k) F^T P_pred(k+1)^-1.
+    The online estimate of a frame stays the causal filter's; the map gets the smoothed one,
+    which removes most of the filter's lag when a moving target is first seen. Memory is
+    bounded: ``lag`` states per live track.
+    """
+
+    def __init__(self, lag: int = 15):
+        self.lag = lag
+        self.hist: dict[int, list[dict]] = {}
+
+    def add(self, tid: int, row: int, f: CVFilter) -> list[tuple[int, np.ndarray]]:
+        h = self.hist.setdefault(tid, [])
+        if h and f.predicted is not None:
+            F, xp, Pp = f.predicted
+            h[-1]["C"] = h[-1]["P"] @ F.T @ np.linalg.pinv(Pp)
+            h[-1]["x_next_pred"] = xp
+        elif h:  # no prediction links them (cannot happen with one filter per track): restart
+            out = self._finish(tid)
+            h = self.hist.setdefault(tid, [])
+            h.append({"row": row, "x": f.x.copy(), "P": f.P.copy()})
+            return out
+        h.append({"row": row, "x": f.x.copy(), "P": f.P.copy()})
+        if len(h) > self.lag:
+            xs = self._backward(h)
+            e = h.pop(0)
+            return [(e["row"], xs[0])]
+        return []
+
+    @staticmethod
+    def _backward(h: list[dict]) -> list[np.ndarray]:
+        xs = [None] * len(h)
+        xs[-1] = h[-1]["x"]
+        for i in range(len(h) - 2, -1, -1):
+            xs[i] = h[i]["x"] + h[i]["C"] @ (xs[i + 1] - h[i]["x_next_pred"])
+        return xs
+
+    def _finish(self, tid: int) -> list[tuple[int, np.ndarray]]:
+        h = self.hist.pop(tid, [])
+        return [(e["row"], x) for e, x in zip(h, self._backward(h), strict=True)] if h else []
+
+    def end(self, tids) -> list[tuple[int, np.ndarray]]:
+        """Final estimates of tracks that can never be updated again."""
+        return [r for t in list(tids) if t in self.hist for r in self._finish(t)]
+
+    def flush(self) -> list[tuple[int, np.ndarray]]:
+        return self.end(list(self.hist))
+
+    def transform(self, R6: np.ndarray) -> None:
+        """The world frame turned by R6 (6x6, the rotation on position and velocity)."""
+        for h in self.hist.values():
+            for e in h:
+                e["x"] = R6 @ e["x"]
+                e["P"] = R6 @ e["P"] @ R6.T
+                if "C" in e:
+                    e["C"] = R6 @ e["C"] @ R6.T
+                    e["x_next_pred"] = R6 @ e["x_next_pred"]
 
 
 def warp_mask(mask: np.ndarray, flow: np.ndarray) -> np.ndarray:

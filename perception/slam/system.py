@@ -44,6 +44,7 @@ from perception.slam.imu import (
 )
 from perception.slam.objects import (
     CVFilter,
+    LagSmoother,
     Tracker,
     centroid,
     object_motion,
@@ -80,6 +81,9 @@ class SlamConfig:
     # targets' depth from one disparity plane fitted to each whole mask (perception/stereo/refine.py)
     # instead of SGM's per-pixel depth: median depth error inside GT masks on convoy 2.06 -> 0.41 m
     object_stereo: bool = True
+    # the global map's target states are smoothed backwards over this many later frames (fixed-lag
+    # RTS, perception/slam/objects.py LagSmoother); 0 = the causal filter's states, as online
+    target_lag: int = 15
     # per-class offsets of the visible centre from the target's centre, learned on the training
     # split (perception/slam/shapes.py); "" = none
     class_offsets: str = str(DEFAULT_OFFSETS)
@@ -138,6 +142,7 @@ class DynamicSLAM:
         self.timing = defaultdict(list)
         self.tracker = Tracker()
         self.rows = RowLog()
+        self.smoother = LagSmoother(self.cfg.target_lag) if self.cfg.target_lag > 0 else None
         self.map_pts: list[np.ndarray] = []
         self.imu_on = self.cfg.imu != "off"
         noise = meta.raw.get("imu_noise", {})
@@ -192,6 +197,8 @@ class DynamicSLAM:
                 R6 = np.kron(np.eye(2), A[:3, :3])
                 t.filter.x = R6 @ t.filter.x
                 t.filter.P = R6 @ t.filter.P @ R6.T
+        if self.smoother is not None:
+            self.smoother.transform(np.kron(np.eye(2), A[:3, :3]))
         self.rows.rotate(A[:3, :3])
         self.map_pts = [P @ A[:3, :3].T for P in self.map_pts]
 
@@ -533,11 +540,21 @@ class DynamicSLAM:
                 track.filter.update_velocity(*vel)
             p, v = track.filter.position, track.filter.velocity
             self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving])
+            if self.smoother is not None:
+                for row, x in self.smoother.add(track.id, len(self.rows) - 1, track.filter):
+                    self.rows.f[row] = x
+        if self.smoother is not None:  # tracks past the gap never come back: their states are final
+            gone = [tid for tid in self.smoother.hist if k - self.tracker.tracks[tid].last_frame > self.tracker.max_gap]
+            for row, x in self.smoother.end(gone):
+                self.rows.f[row] = x
 
     # ------------------------------------------------------------------ output
     def write(self, out: str | Path, result: dict, extra: dict) -> None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
+        if self.smoother is not None:
+            for row, x in self.smoother.flush():
+                self.rows.f[row] = x
         fmt.write_tum(out / "trajectory.tum", np.array(self.t_ns, np.int64), np.array(self.X))
         rows = []
         for r in self.rows.all():  # class by vote over the whole track

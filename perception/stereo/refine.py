@@ -32,6 +32,12 @@ class RefineParams:
     min_pixels: int = 12
     max_shift_px: float = 2.0  # a fit that moves further than this from the SGM start is refused
     min_disparity_px: float = 0.3
+    # both images are smoothed first: linear interpolation of a sharp image favours integer
+    # shifts (pixel locking); measured median error on the four scenarios' GT masks, sigma 0 / 0.4 /
+    # 0.8 / 1.2 px: convoy 0.023 / 0.026 / 0.016 / 0.023, air-threat 0.074 / 0.065 / 0.022 / 0.035
+    blur_sigma_px: float = 0.8
+    search_px: float = 1.5  # coarse search of the constant disparity, +- this around the SGM start
+    search_step_px: float = 0.1
     plane_min_pixels: int = 150  # smaller masks fit a constant disparity (a plane's tilt is unpinned)
 
 
@@ -45,9 +51,12 @@ class ObjectStereo:
     """Per-mask disparity planes on one rectified pair (grey float32 images)."""
 
     def __init__(self, left_gray: np.ndarray, right_gray: np.ndarray, params: RefineParams | None = None):
+        self.p = params or RefineParams()
+        if self.p.blur_sigma_px > 0:
+            left_gray = cv2.GaussianBlur(left_gray, (0, 0), self.p.blur_sigma_px)
+            right_gray = cv2.GaussianBlur(right_gray, (0, 0), self.p.blur_sigma_px)
         self.L, self.R = left_gray, right_gray
         self.Rx = cv2.Sobel(right_gray, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-        self.p = params or RefineParams()
 
     def plane(self, mask: np.ndarray, d0: float) -> tuple[np.ndarray, float, float] | None:
         """(a, b, c), u_c, v_c of the disparity plane of ``mask`` fitted from ``d0`` (px), or None
@@ -82,8 +91,20 @@ class ObjectStereo:
 
         theta0 = np.zeros(n_par)
         theta0[0] = float(d0)
-        theta = theta0.copy()
         r0, _, inside0 = residual(theta0)
+        # a coarse search of the constant disparity first: on weakly textured targets the cost is
+        # flat enough that Gauss-Newton from SGM's start stalls short of the minimum
+        best, best_cost = float(d0), np.inf
+        for d in np.arange(max(d0 - p.search_px, p.min_disparity_px), d0 + p.search_px + 1e-9, p.search_step_px):
+            t = np.zeros(n_par)
+            t[0] = d
+            r, _, ins = residual(t)
+            if ins.sum() >= p.min_pixels:
+                c = float(np.mean(np.abs(r[ins])))
+                if c < best_cost:
+                    best, best_cost = float(d), c
+        theta = np.zeros(n_par)
+        theta[0] = best
         for _ in range(p.iterations):
             r, mx, inside = residual(theta)
             if inside.sum() < p.min_pixels:
@@ -170,13 +191,14 @@ def measure(seq_dir: str, frame_step: int = 3, min_pixels: int = 50) -> dict:
         masks = {int(obj["instance_id"][k]): inst == int(obj["instance_id"][k]) for k in rows}
         ref, done = refine_mask_depth(depth, left, right, masks, fb)
         for tag, m in masks.items():
-            ok = m & (gt > 0) & (depth > 0)
+            ok = m & (gt > 0) & (depth > 0)  # SGM's valid pixels
             if ok.sum() < 5:
                 continue
-            truth = np.median(fb / gt[ok])
             refused += tag not in done
-            for name, d in (("sgm", depth), ("refined", ref)):
-                dm = np.median(fb / d[ok])
+            # each against the truth over the pixels it gives a depth for (the plane covers the mask)
+            for name, d, sel in (("sgm", depth, ok), ("refined", ref, m & (gt > 0) & (ref > 0))):
+                truth = np.median(fb / gt[sel])
+                dm = np.median(fb / d[sel])
                 err[name].append(dm - truth)
                 zerr[name].append(fb / dm - fb / truth)
     out = {"sequence": seq_dir, "masks": len(err["sgm"]), "refused": refused}

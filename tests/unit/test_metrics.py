@@ -480,6 +480,22 @@ class TestTrajectory:
         np.testing.assert_allclose(a["T_gt_est"], inv_T(B), atol=1e-9)
         assert a["errors_m"].shape == (len(T_gt),)
 
+    def test_pose_alignment_pins_the_roll_of_a_straight_path(self):
+        """Collinear positions leave the rotation about the line free; the orientations pin it."""
+        rng = _rng()
+        n = 40
+        x = np.linspace(0.0, 20.0, n)
+        T_gt = make_T(np.broadcast_to(np.eye(3), (n, 3, 3)), np.stack([x, np.zeros(n), np.zeros(n)], 1))
+        B = make_T(rpy_to_rot(np.array(0.03), np.array(0.0), np.array(0.2)), np.array([5.0, -3.0, 1.0]))
+        T_est = B @ T_gt
+        T_est[:, :3, 3] += rng.normal(scale=0.02, size=(n, 3))  # noisy positions, exact orientations
+        A = trajectory.pose_alignment(T_gt, T_est)
+        target_est = B @ np.array([30.0, 60.0, 2.0, 1.0])  # a target 60 m to the side
+        assert np.linalg.norm((A @ target_est)[:3] - [30.0, 60.0, 2.0]) < 0.1
+        np.testing.assert_allclose(A[:3, :3], inv_T(B)[:3, :3], atol=2e-3)
+        a = trajectory.ate(T_gt, T_est)  # positions only: the roll about x is left to the noise
+        assert np.linalg.norm((a["T_gt_est"] @ target_est)[:3] - [30.0, 60.0, 2.0]) > 0.1
+
     def test_ate_of_alternating_offsets_is_the_offset(self):
         d, n = 0.3, 100
         y = np.arange(n, dtype=float)
