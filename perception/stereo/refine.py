@@ -2,17 +2,21 @@
 
 Semi-global matching decides each pixel's disparity from a 3x3 block (with 1/16-px steps that
 lock to integers), so a target 50 m away (disparity ~3 px at fx ~381 px, b = 0.4 m) gets a median
-depth off by metres: on the generated convoy scene the median SGM disparity inside ground-truth
-masks errs by 0.19 px RMS (2.3 m median depth error). A target is a compact rigid body, so its
-disparity over the image is close to a plane, d(u, v) = a + b (u - u_c) + c (v - v_c). Fitting
-that plane to all of the mask's pixels at once (Lucas-Kanade along the epipolar line, Gauss-Newton
-with Huber weights, starting from the SGM median) uses thousands of pixels, the silhouette edges
-included, instead of one 3x3 block: the same measurement gives 0.034 px median error (0.43 m).
-The mask is eroded by one pixel for the fit so that the background behind the edge does not pull
-it, and the fitted plane is then evaluated on the whole mask.
+depth off by metres. A target is a compact rigid body, so its disparity over the image is close
+to a plane, d(u, v) = a + b (u - u_c) + c (v - v_c). This module fits that plane to all of the
+mask's pixels at once: a coarse search of the constant disparity around SGM's median, then
+Lucas-Kanade along the epipolar line (Gauss-Newton with Huber weights) on images smoothed by
+0.8 px against pixel locking. Thousands of pixels, silhouette edges included, instead of one
+3x3 block. The mask is eroded by one pixel for the fit so that the background behind the edge
+does not pull it, pixels next to a nearer neighbour (an occluder's edge) are left out, and the
+fitted plane is then evaluated on the whole mask. A fit no better than SGM's start, or one that
+runs away, is refused and the mask keeps SGM's depth.
 
-Measured with `python -m perception.stereo.refine SEQ` (ground-truth masks; error of the median
-disparity inside each mask against the ground-truth depth's).
+`python -m perception.stereo.refine SEQ...` measures it on ground-truth masks (error of the
+median disparity inside each mask against the ground-truth depth's). On the four benchmark
+scenarios (60 frames, every 3rd), median error SGM -> refined: convoy 0.149 -> 0.017 px
+(depth 2.06 -> 0.24 m), default 0.128 -> 0.029 px, urban 0.117 -> 0.046 px, air-threat
+0.174 -> 0.026 px (5.9 -> 1.0 m).
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ class RefineParams:
     search_px: float = 1.5  # coarse search of the constant disparity, +- this around the SGM start
     search_step_px: float = 0.1
     plane_min_pixels: int = 150  # smaller masks fit a constant disparity (a plane's tilt is unpinned)
+    occluder_px: int = 2  # fit pixels this close to a nearer neighbour (an occluding edge) are dropped
 
 
 def gray(img: np.ndarray) -> np.ndarray:
@@ -58,11 +63,19 @@ class ObjectStereo:
         self.L, self.R = left_gray, right_gray
         self.Rx = cv2.Sobel(right_gray, cv2.CV_32F, 1, 0, ksize=3) / 8.0
 
-    def plane(self, mask: np.ndarray, d0: float) -> tuple[np.ndarray, float, float] | None:
+    def plane(
+        self, mask: np.ndarray, d0: float, occluders: np.ndarray | None = None
+    ) -> tuple[np.ndarray, float, float] | None:
         """(a, b, c), u_c, v_c of the disparity plane of ``mask`` fitted from ``d0`` (px), or None
         when the mask is too small, its texture does not constrain the fit, or the fit runs away."""
         p = self.p
         fit_mask = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        if occluders is not None and occluders.any():
+            # an edge the target shares with something nearer is that occluder's edge: its disparity
+            # is the occluder's, so the pixels next to it are left out of the fit
+            near = cv2.dilate(occluders.astype(np.uint8), np.ones((2 * p.occluder_px + 1,) * 2, np.uint8)).astype(bool)
+            if (fit_mask & ~near).sum() >= p.min_pixels:
+                fit_mask = fit_mask & ~near
         if fit_mask.sum() < p.min_pixels:
             fit_mask = mask
         ys, xs = np.nonzero(fit_mask)
@@ -130,9 +143,9 @@ class ObjectStereo:
             return None  # no better than SGM's start
         return np.concatenate([theta, np.zeros(3 - n_par)]), uc, vc
 
-    def disparity(self, mask: np.ndarray, d0: float) -> np.ndarray | None:
+    def disparity(self, mask: np.ndarray, d0: float, occluders: np.ndarray | None = None) -> np.ndarray | None:
         """The fitted plane's disparity at every pixel of ``mask`` (np.nonzero order), or None."""
-        fit = self.plane(mask, d0)
+        fit = self.plane(mask, d0, occluders)
         if fit is None:
             return None
         theta, uc, vc = fit
@@ -161,7 +174,10 @@ def refine_mask_depth(
         z = z[z > 0]
         if len(z) < 5:
             continue
-        d = ost.disparity(m, float(np.median(fx_baseline / z)))
+        d0 = float(np.median(fx_baseline / z))
+        ring = cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & ~m
+        occ = ring & (depth > 0) & (depth < 0.92 * fx_baseline / d0)  # nearer than the target by 8 %
+        d = ost.disparity(m, d0, occ)
         if d is None:
             continue
         out[m] = (fx_baseline / d).astype(out.dtype)
