@@ -84,6 +84,10 @@ class SlamConfig:
     # the global map's target states are smoothed backwards over this many later frames (fixed-lag
     # RTS, perception/slam/objects.py LagSmoother); 0 = the causal filter's states, as online
     target_lag: int = 15
+    # a new mask that no track's warped mask overlaps may still be a target seen before (after an
+    # occlusion longer than the mask gap): it takes the track of the same class whose filter
+    # predicts it within the chi-square gate, if that track was last seen at most this many frames ago
+    reid_frames: int = 30
     # per-class offsets of the visible centre from the target's centre, learned on the training
     # split (perception/slam/shapes.py); "" = none
     class_offsets: str = str(DEFAULT_OFFSETS)
@@ -142,6 +146,7 @@ class DynamicSLAM:
         self.timing = defaultdict(list)
         self.tracker = Tracker()
         self.rows = RowLog()
+        self.reids = 0  # tracks taken up again after a loss (_reidentify)
         self.smoother = LagSmoother(self.cfg.target_lag) if self.cfg.target_lag > 0 else None
         self.map_pts: list[np.ndarray] = []
         self.imu_on = self.cfg.imu != "off"
@@ -516,8 +521,10 @@ class DynamicSLAM:
         masks = {int(d["id"]): labels == int(d["id"]) for d in pri.detections if (labels == int(d["id"])).any()}
         cls = {int(d["id"]): int(d["class_id"]) for d in pri.detections}
         assoc = self.tracker.associate(k, masks, prev["flow"] if prev is not None else None)
-        self.assoc = {k: assoc, k - 1: self.assoc.get(k - 1, {})}
         t_s = (self.t_ns[k] - self.t_ns[0]) * 1e-9
+        if cfg.reid_frames > 0:
+            self._reidentify(k, t_s, assoc, masks, cls, depth)
+        self.assoc = {k: assoc, k - 1: self.assoc.get(k - 1, {})}
         for tag, track in assoc.items():
             track.votes[cls[tag]] += 1
             c = centroid(masks[tag], depth, self.K, self.X[-1], track.class_id)
@@ -548,6 +555,56 @@ class DynamicSLAM:
             for row, x in self.smoother.end(gone):
                 self.rows.f[row] = x
 
+    def _reidentify(self, k: int, t_s: float, assoc: dict, masks: dict, cls: dict, depth: np.ndarray) -> None:
+        """Give the masks that started a track this frame the track of a target lost within
+        ``reid_frames`` when its filter predicts them (same class, Mahalanobis gate, Hungarian)."""
+        from scipy.optimize import linear_sum_assignment
+
+        new = [tag for tag, tr in assoc.items() if tr.filter is None and not tr.votes]
+        if not new:
+            return
+        taken = {tr.id for tr in assoc.values()}
+        cands = [
+            tr
+            for tr in self.tracker.tracks.values()
+            if tr.id not in taken and tr.filter is not None and 0 < k - tr.last_frame <= self.cfg.reid_frames
+        ]
+        if not cands:
+            return
+        cam = self.X[-1][:3, 3]
+        cost = np.full((len(new), len(cands)), np.inf)
+        for a, tag in enumerate(new):
+            c = centroid(masks[tag], depth, self.K, self.X[-1], cls[tag])
+            if c is None:
+                continue
+            if self.offsets:
+                c = corrected_centre(c, cls[tag], self.offsets, None, cam)
+            sigma = position_sigma_m(float(np.linalg.norm(c - cam)), self.K[0, 0], self.meta.baseline_m, 0.08)
+            for b, tr in enumerate(cands):
+                if tr.class_id != cls[tag]:
+                    continue
+                f = tr.filter
+                dt = t_s - f.t
+                F = np.eye(6)
+                F[:3, 3:] = np.eye(3) * dt
+                x, P = F @ f.x, F @ f.P @ F.T
+                S = P[:3, :3] + np.eye(3) * (sigma**2 + f.q * dt**4 / 4)
+                y = c - x[:3]
+                d2 = float(y @ np.linalg.solve(S, y))
+                if d2 < 16.3:  # chi-square, 3 dof, 99.9 %
+                    cost[a, b] = d2
+        if not np.isfinite(cost).any():
+            return
+        ra, rb = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e9))
+        for a, b in zip(ra, rb, strict=True):
+            if not np.isfinite(cost[a, b]):
+                continue
+            tag, old = new[a], cands[b]
+            del self.tracker.tracks[assoc[tag].id]
+            old.last_mask, old.last_frame = masks[tag], k
+            assoc[tag] = old
+            self.reids += 1
+
     # ------------------------------------------------------------------ output
     def write(self, out: str | Path, result: dict, extra: dict) -> None:
         out = Path(out)
@@ -573,6 +630,7 @@ class DynamicSLAM:
             "lost": result["lost"],
             "imu_initialised": self.imu_ready,
             "imu_window_optimisations": self.imu_windows,
+            "target_reidentifications": self.reids,
             "timing": {"slam_fps": result["fps"], "seconds": result["seconds"], "per_stage_ms": timing},
             **extra,
         }

@@ -1,0 +1,162 @@
+"""Target state estimation: the fixed-lag RTS smoother against the batch solution, and taking a
+lost target's track up again (re-identification) against hand-made tracks."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from perception.slam.objects import CVFilter, LagSmoother, Track
+from perception.slam.system import DynamicSLAM, SlamConfig
+
+
+def _track(rng, n=40, dt=0.1, sigma=0.8):
+    t = np.arange(n) * dt
+    v = np.array([6.0, -2.0, 0.0])
+    truth = np.array([10.0, 40.0, 1.5]) + t[:, None] * v + 0.3 * np.sin(t)[:, None]
+    return t, truth, truth + rng.normal(scale=sigma, size=truth.shape)
+
+
+def _filter_and_smooth(t, z, sigma, lag):
+    f = CVFilter(z[0], sigma)
+    sm = LagSmoother(lag)
+    filtered, smoothed = np.zeros((len(t), 6)), np.zeros((len(t), 6))
+    for k in range(len(t)):
+        f.update(t[k], z[k], sigma, None)
+        filtered[k] = f.x
+        for row, x in sm.add(7, k, f):
+            smoothed[row] = x
+    for row, x in sm.flush():
+        smoothed[row] = x
+    return f, filtered, smoothed
+
+
+def _batch(t, z, sigma, f):
+    """MAP of the whole linear-Gaussian problem by least squares: the unknowns are the first state
+    and the white acceleration of each step (x_k = F x_(k-1) + G w_k, w_k ~ N(0, q I)), with the
+    filter's prior on the first state and position measurements. RTS must reproduce it."""
+    n = len(t)
+    m = 6 + 3 * (n - 1)
+    maps = [np.hstack([np.eye(6), np.zeros((6, m - 6))])]  # x_k = maps[k] @ theta
+    for k in range(1, n):
+        dt = t[k] - t[k - 1]
+        F = np.eye(6)
+        F[:3, 3:] = np.eye(3) * dt
+        G = np.vstack([np.eye(3) * 0.5 * dt * dt, np.eye(3) * dt])
+        Mk = F @ maps[-1]
+        Mk[:, 6 + 3 * (k - 1) : 9 + 3 * (k - 1)] += G
+        maps.append(Mk)
+    rows, rhs = [], []
+    P0 = np.diag([sigma**2] * 3 + [25.0] * 3)
+    W0 = np.linalg.cholesky(np.linalg.inv(P0)).T
+    rows.append(W0 @ maps[0])
+    rhs.append(W0 @ np.concatenate([z[0], np.zeros(3)]))
+    for k in range(n):
+        rows.append(maps[k][:3] / sigma)
+        rhs.append(z[k] / sigma)
+    for k in range(1, n):
+        sel = np.zeros((3, m))
+        sel[:, 6 + 3 * (k - 1) : 9 + 3 * (k - 1)] = np.eye(3) / np.sqrt(f.q)
+        rows.append(sel)
+        rhs.append(np.zeros(3))
+    theta = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+    return np.array([Mk @ theta for Mk in maps])
+
+
+def test_rts_with_a_long_lag_equals_the_batch_solution():
+    rng = np.random.default_rng(3)
+    t, _, z = _track(rng, n=25)
+    f, _, smoothed = _filter_and_smooth(t, z, 0.8, lag=100)
+    np.testing.assert_allclose(smoothed, _batch(t, z, 0.8, f), atol=1e-5)
+
+
+def test_fixed_lag_smoothing_beats_the_filter():
+    rng = np.random.default_rng(4)
+    err_f, err_s = [], []
+    for _ in range(5):
+        t, truth, z = _track(rng)
+        _, filtered, smoothed = _filter_and_smooth(t, z, 0.8, lag=10)
+        err_f.append(np.linalg.norm(filtered[:, :3] - truth, axis=1))
+        err_s.append(np.linalg.norm(smoothed[:, :3] - truth, axis=1))
+    rf, rs = np.sqrt(np.mean(np.concatenate(err_f) ** 2)), np.sqrt(np.mean(np.concatenate(err_s) ** 2))
+    assert rs < 0.8 * rf, (rs, rf)
+
+
+def test_smoother_turns_with_the_world():
+    rng = np.random.default_rng(5)
+    t, _, z = _track(rng, n=12)
+    c, s = np.cos(0.4), np.sin(0.4)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    R6 = np.kron(np.eye(2), R)
+    f, sm = CVFilter(z[0], 0.8), LagSmoother(100)
+    f2, sm2 = CVFilter(R @ z[0], 0.8), LagSmoother(100)
+    for k in range(len(t)):
+        if k == 6:  # turn the first world half-way
+            f.x, f.P = R6 @ f.x, R6 @ f.P @ R6.T
+            sm.transform(R6)
+        f.update(t[k], (R @ z[k]) if k >= 6 else z[k], 0.8, None)
+        sm.add(1, k, f)
+        f2.update(t[k], R @ z[k], 0.8, None)
+        sm2.add(1, k, f2)
+    a, b = dict(sm.flush()), dict(sm2.flush())
+    for k in range(len(t)):
+        np.testing.assert_allclose(a[k], b[k], atol=1e-6)
+
+
+def _slam():
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    s = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets=""))
+    s.X = [np.eye(4)]
+    return s
+
+
+def _lost_track(slam, tid, cls, p, v, last_frame, t):
+    tr = Track(tid)
+    tr.votes[cls] += 5
+    tr.last_frame = last_frame
+    tr.filter = CVFilter(np.asarray(p, float), 0.5)
+    tr.filter.x[3:] = v
+    tr.filter.P[3:, 3:] = np.eye(3) * 0.1
+    tr.filter.t = t
+    slam.tracker.tracks[tid] = tr
+    slam.tracker.next_id = max(slam.tracker.next_id, tid + 1)
+    return tr
+
+
+def _mask_at(K, P, shape=(240, 320), half=6):
+    """A square mask around the projection of camera-frame point P, with its depth."""
+    u, v = K[0, 0] * P[0] / P[2] + K[0, 2], K[1, 1] * P[1] / P[2] + K[1, 2]
+    m = np.zeros(shape, bool)
+    m[int(v) - half : int(v) + half, int(u) - half : int(u) + half] = True
+    return m
+
+
+def test_a_target_lost_behind_cover_gets_its_track_back():
+    slam = _slam()
+    K = slam.K
+    # a truck (class 8) last seen 12 frames ago at (2, 0, 30) m driving +x at 5 m/s, and a jeep
+    # (class 6) lost nearby; the truck reappears where its filter predicts it
+    truck = _lost_track(slam, 1, 8, [2.0, 0.0, 30.0], [5.0, 0.0, 0.0], last_frame=0, t=0.0)
+    _lost_track(slam, 2, 6, [6.0, 0.0, 31.0], [0.0, 0.0, 0.0], last_frame=0, t=0.0)
+    k, t_s = 12, 1.2
+    P_seen = np.array([2.0 + 5.0 * 1.2, 0.0, 30.0])
+    depth = np.full((240, 320), 30.0, np.float32)
+    masks = {5: _mask_at(K, P_seen)}
+    assoc = slam.tracker.associate(k, masks, None)
+    assert assoc[5].id not in (1, 2)  # no mask overlap: a new track at first
+    slam._reidentify(k, t_s, assoc, masks, {5: 8}, depth)
+    assert assoc[5] is truck and truck.last_frame == k
+    assert len(slam.tracker.tracks) == 2 and slam.reids == 1
+
+
+def test_reidentification_refuses_the_wrong_class_and_far_targets():
+    for cls, P_seen in ((6, [8.0, 0.0, 30.0]), (8, [20.0, 0.0, 30.0])):
+        slam = _slam()
+        _lost_track(slam, 1, 8, [2.0, 0.0, 30.0], [5.0, 0.0, 0.0], last_frame=0, t=0.0)
+        depth = np.full((240, 320), 30.0, np.float32)
+        masks = {5: _mask_at(slam.K, np.array(P_seen))}
+        assoc = slam.tracker.associate(12, masks, None)
+        slam._reidentify(12, 1.2, assoc, masks, {5: cls}, depth)
+        assert assoc[5].id != 1 and slam.reids == 0
