@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from perception.slam.frontend import sample_flow
+from perception.stereo.refine import bbox
 
 #: typical half size (m) of each class seen from the side: the visible surface's offset from the centre
 HALF_DEPTH_M = {1: 1.3, 2: 1.7, 3: 1.3, 4: 1.0, 5: 0.4, 6: 0.9, 7: 1.3, 8: 1.25}
@@ -41,6 +42,16 @@ class Track:
         return self.votes.most_common(1)[0][0]
 
 
+def _nonzero(mask: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of the mask's pixels with depth (row-major), found in its bounding box."""
+    box = bbox(mask)
+    if box is None:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    y0, y1, x0, x1 = box
+    ys, xs = np.nonzero(mask[y0:y1, x0:x1] & (depth[y0:y1, x0:x1] > 0))
+    return ys + y0, xs + x0
+
+
 def scene_flow_points(
     mask: np.ndarray,
     depth0: np.ndarray,
@@ -54,7 +65,7 @@ def scene_flow_points(
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """World points of a mask at t (depth0) and where the flow carries them at t+1 (depth1):
     (P0, P1), each (N, 3); None when fewer than 10 pixels have depth at both ends."""
-    ys, xs = np.nonzero(mask & (depth0 > 0))
+    ys, xs = _nonzero(mask, depth0)
     if len(xs) < 10:
         return None
     if len(xs) > max_pixels:
@@ -152,7 +163,7 @@ def centroid(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, T_w_c: np.ndarr
     """World position of the target's centre from its visible points, or None: the centre of the
     5-95 % box of the visible points, pushed back horizontally along the viewing direction by half
     the class's typical depth (the camera sees the near side)."""
-    ys, xs = np.nonzero(mask & (depth > 0))
+    ys, xs = _nonzero(mask, depth)
     if len(xs) < 5:
         return None
     z = depth[ys, xs]

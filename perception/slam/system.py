@@ -167,6 +167,7 @@ class DynamicSLAM:
         self.init_start = 0
         self.assoc: dict[int, dict] = {}  # frame -> {tag: Track} of the last two frames
         self._refined: set[int] = set()  # tags of this frame whose depth is the refined mask disparity
+        self._masks: dict[int, np.ndarray] = {}  # this frame's instance masks by tag
         self.next_landmark = 0
         self.window = None
         if self.cfg.backend == "window":
@@ -278,10 +279,11 @@ class DynamicSLAM:
         t = self._tic()
         if labels is not None and pri is not None:
             odepth, self._refined = depth, set()
+            masks = {int(d["id"]): labels == int(d["id"]) for d in pri.detections}
+            self._masks = {i: m for i, m in masks.items() if m.any()}
             if cfg.object_stereo:
-                masks = {int(d["id"]): labels == int(d["id"]) for d in pri.detections}
                 odepth, self._refined = refine_mask_depth(
-                    depth, left, right, {i: m for i, m in masks.items() if m.any()}, self.K[0, 0] * self.meta.baseline_m
+                    depth, left, right, self._masks, self.K[0, 0] * self.meta.baseline_m
                 )
             self._objects(k, pri, labels, odepth, prev)
             depth = odepth  # the next frame's scene flow starts from the targets' refined depth
@@ -292,6 +294,7 @@ class DynamicSLAM:
             "feats": feats,
             "depth": depth,
             "labels": labels,
+            "masks": self._masks if labels is not None else {},
             "flow": pri.flow if pri is not None else None,
             "dets": pri.detections if pri is not None else [],
         }
@@ -497,10 +500,13 @@ class DynamicSLAM:
         # moving test for the instances of k-1 (flow k-1 -> k, depth at both, poses at both)
         if prev is not None and prev["labels"] is not None and prev["flow"] is not None and k > 0:
             dt = (self.t_ns[k] - self.t_ns[k - 1]) * 1e-9
+            prev_masks = prev.get("masks") or {}
             for tag, track in self.assoc.get(k - 1, {}).items():
+                pm = prev_masks.get(tag)
                 pts = scene_flow_points(
-                    prev["labels"] == tag, prev["depth"], depth, prev["flow"], self.K, self.X[-2], self.X[-1]
-                )
+                    pm if pm is not None else prev["labels"] == tag, prev["depth"], depth, prev["flow"], self.K,
+                    self.X[-2], self.X[-1],
+                )  # fmt: skip
                 if pts is None:
                     continue
                 m, _ = scene_flow_moving(
@@ -518,7 +524,7 @@ class DynamicSLAM:
                 if kk == k - 1 and tr is not None and tr.filter is not None:
                     c = tr.filter.position
                     self.object_velocity[tid] = ((H[:3, :3] @ c + H[:3, 3] - c) / dt, 0.5)
-        masks = {int(d["id"]): labels == int(d["id"]) for d in pri.detections if (labels == int(d["id"])).any()}
+        masks = self._masks  # this frame's instance masks (step)
         cls = {int(d["id"]): int(d["class_id"]) for d in pri.detections}
         assoc = self.tracker.associate(k, masks, prev["flow"] if prev is not None else None)
         t_s = (self.t_ns[k] - self.t_ns[0]) * 1e-9

@@ -42,6 +42,7 @@ class RefineParams:
     blur_sigma_px: float = 0.8
     search_px: float = 1.5  # coarse search of the constant disparity, +- this around the SGM start
     search_step_px: float = 0.1
+    search_pixels: int = 600  # the coarse search uses about this many of the fit's pixels
     plane_min_pixels: int = 150  # smaller masks fit a constant disparity (a plane's tilt is unpinned)
     occluder_px: int = 2  # fit pixels this close to a nearer neighbour (an occluding edge) are dropped
 
@@ -68,19 +69,29 @@ class ObjectStereo:
     ) -> tuple[np.ndarray, float, float] | None:
         """(a, b, c), u_c, v_c of the disparity plane of ``mask`` fitted from ``d0`` (px), or None
         when the mask is too small, its texture does not constrain the fit, or the fit runs away."""
+        box = bbox(mask, self.p.occluder_px + 2)
+        if box is None:
+            return None
+        y0, y1, x0, x1 = box
+        occ = occluders[y0:y1, x0:x1] if occluders is not None else None
+        return self._plane(mask[y0:y1, x0:x1], y0, x0, d0, occ)
+
+    def _plane(self, mc: np.ndarray, y0: int, x0: int, d0: float, occ: np.ndarray | None):
+        """plane() on a crop ``mc`` of the mask whose top-left pixel is (x0, y0)."""
         p = self.p
-        fit_mask = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        if occluders is not None and occluders.any():
+        fit_mask = cv2.erode(mc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        if occ is not None and occ.any():
             # an edge the target shares with something nearer is that occluder's edge: its disparity
             # is the occluder's, so the pixels next to it are left out of the fit
-            near = cv2.dilate(occluders.astype(np.uint8), np.ones((2 * p.occluder_px + 1,) * 2, np.uint8)).astype(bool)
+            near = cv2.dilate(occ.astype(np.uint8), np.ones((2 * p.occluder_px + 1,) * 2, np.uint8)).astype(bool)
             if (fit_mask & ~near).sum() >= p.min_pixels:
                 fit_mask = fit_mask & ~near
         if fit_mask.sum() < p.min_pixels:
-            fit_mask = mask
+            fit_mask = mc
         ys, xs = np.nonzero(fit_mask)
         if len(xs) < p.min_pixels:
             return None
+        ys, xs = ys + y0, xs + x0
         if len(xs) > p.max_pixels:
             step = int(np.ceil(len(xs) / p.max_pixels))
             ys, xs = ys[::step], xs[::step]
@@ -92,11 +103,11 @@ class ObjectStereo:
         my = ys.astype(np.float32)[None]
         W = self.L.shape[1]
 
-        def residual(theta):
-            mx = (xs - A @ theta).astype(np.float32)
+        def residual(theta, sel=slice(None)):
+            mx = (xs[sel] - A[sel] @ theta).astype(np.float32)
             inside = (mx >= 1.0) & (mx <= W - 2.0)
-            Rv = cv2.remap(self.R, mx[None], my, cv2.INTER_LINEAR)[0]
-            return Rv - Lv, mx, inside
+            Rv = cv2.remap(self.R, mx[None], my[:, sel], cv2.INTER_LINEAR)[0]
+            return Rv - Lv[sel], mx, inside
 
         def cost(r, s):  # Huber
             a = np.abs(r)
@@ -107,12 +118,13 @@ class ObjectStereo:
         r0, _, inside0 = residual(theta0)
         # a coarse search of the constant disparity first: on weakly textured targets the cost is
         # flat enough that Gauss-Newton from SGM's start stalls short of the minimum
+        sub = slice(None, None, max(1, len(xs) // p.search_pixels))
         best, best_cost = float(d0), np.inf
         for d in np.arange(max(d0 - p.search_px, p.min_disparity_px), d0 + p.search_px + 1e-9, p.search_step_px):
             t = np.zeros(n_par)
             t[0] = d
-            r, _, ins = residual(t)
-            if ins.sum() >= p.min_pixels:
+            r, _, ins = residual(t, sub)
+            if ins.sum() >= min(p.min_pixels, len(ins)):
                 c = float(np.mean(np.abs(r[ins])))
                 if c < best_cost:
                     best, best_cost = float(d), c
@@ -145,13 +157,35 @@ class ObjectStereo:
 
     def disparity(self, mask: np.ndarray, d0: float, occluders: np.ndarray | None = None) -> np.ndarray | None:
         """The fitted plane's disparity at every pixel of ``mask`` (np.nonzero order), or None."""
-        fit = self.plane(mask, d0, occluders)
+        box = bbox(mask, self.p.occluder_px + 2)
+        if box is None:
+            return None
+        y0, y1, x0, x1 = box
+        occ = occluders[y0:y1, x0:x1] if occluders is not None else None
+        return self._disparity(mask[y0:y1, x0:x1], y0, x0, d0, occ)
+
+    def _disparity(self, mc, y0, x0, d0, occ) -> np.ndarray | None:
+        fit = self._plane(mc, y0, x0, d0, occ)
         if fit is None:
             return None
         theta, uc, vc = fit
-        ys, xs = np.nonzero(mask)
-        d = theta[0] + theta[1] * (xs - uc) / 100.0 + theta[2] * (ys - vc) / 100.0
+        ys, xs = np.nonzero(mc)
+        d = theta[0] + theta[1] * (xs + x0 - uc) / 100.0 + theta[2] * (ys + y0 - vc) / 100.0
         return d if (d >= self.p.min_disparity_px).all() else None
+
+
+def bbox(mask: np.ndarray, margin: int = 0) -> tuple[int, int, int, int] | None:
+    """(y0, y1, x0, x1) of the mask's bounding box grown by ``margin`` (clipped), or None if empty."""
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if not len(rows):
+        return None
+    H, W = mask.shape
+    return (
+        max(rows[0] - margin, 0),
+        min(rows[-1] + margin + 1, H),
+        max(cols[0] - margin, 0),
+        min(cols[-1] + margin + 1, W),
+    )
 
 
 def refine_mask_depth(
@@ -170,17 +204,22 @@ def refine_mask_depth(
         return out, done
     ost = ObjectStereo(gray(left), gray(right), params)
     for tag, m in masks.items():
-        z = depth[m]
+        box = bbox(m, ost.p.occluder_px + 2)
+        if box is None:
+            continue
+        y0, y1, x0, x1 = box
+        mc, dc = m[y0:y1, x0:x1], depth[y0:y1, x0:x1]
+        z = dc[mc]
         z = z[z > 0]
         if len(z) < 5:
             continue
         d0 = float(np.median(fx_baseline / z))
-        ring = cv2.dilate(m.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & ~m
-        occ = ring & (depth > 0) & (depth < 0.92 * fx_baseline / d0)  # nearer than the target by 8 %
-        d = ost.disparity(m, d0, occ)
+        ring = cv2.dilate(mc.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & ~mc
+        occ = ring & (dc > 0) & (dc < 0.92 * fx_baseline / d0)  # nearer than the target by 8 %
+        d = ost._disparity(mc, y0, x0, d0, occ)
         if d is None:
             continue
-        out[m] = (fx_baseline / d).astype(out.dtype)
+        out[y0:y1, x0:x1][mc] = (fx_baseline / d).astype(out.dtype)
         done.add(tag)
     return out, done
 
