@@ -123,16 +123,13 @@ def _stereo_depth(seq, f: int, masks: dict, sgm) -> np.ndarray:
     return refine_mask_depth(depth, left, right, masks, seq.meta.K[0, 0] * seq.meta.baseline_m)[0]
 
 
-def learn_offsets(
-    seq_dirs: list[Path], frame_step: int = 4, min_pixels: int = 300, progress: bool = True, depth: str = "stereo"
-) -> dict:
-    """Per class: the median offset of ``centroid`` from the true centre in the target frame (all
-    views and per view azimuth bin) and in the viewing frame; ``depth``: stereo | gt."""
+def _samples(seq_dirs: list[Path], frame_step: int, min_pixels: int, depth: str, progress: bool):
+    """(class id, centroid estimate, true centre, target rotation, camera position, velocity, moving)
+    of every target view with at least ``min_pixels`` pixels; ``depth``: stereo | gt."""
     from perception.stereo.sgm import SGMStereo
 
     if depth not in ("stereo", "gt"):
         raise ValueError(f"depth must be stereo or gt, got {depth!r}")
-    per: dict[int, list[tuple]] = {}
     it = seq_dirs
     if progress:
         from tqdm import tqdm
@@ -140,6 +137,8 @@ def learn_offsets(
         it = tqdm(seq_dirs, unit="seq", desc="offsets", file=sys.stderr)
     for sd in it:
         seq = fmt.Sequence(sd)
+        if depth == "stereo" and "cam1/rgb" not in seq.modalities:
+            raise ValueError(f"{sd} has no right images: generate it with --modalities full, or pass --depth gt")
         obj = seq.objects()
         T = seq.T_world_cam0
         cls = seq.meta.class_of
@@ -151,7 +150,6 @@ def learn_offsets(
             inst = seq.instance(f)
             masks = {int(obj["instance_id"][k]): inst == int(obj["instance_id"][k]) for k in rows}
             d = seq.depth_m(f) if depth == "gt" else _stereo_depth(seq, f, masks, sgm)
-            cam = T[f][:3, 3]
             for k in rows:
                 iid = int(obj["instance_id"][k])
                 c = centroid(masks[iid], d, seq.meta.K, T[f], cls[iid])
@@ -159,8 +157,18 @@ def learn_offsets(
                     continue
                 P = np.array([obj["x"][k], obj["y"][k], obj["z"][k]])
                 R = quat_to_rot(np.array([obj["qw"][k], obj["qx"][k], obj["qy"][k], obj["qz"][k]]))
-                az = view_azimuth(R, P, cam)
-                per.setdefault(cls[iid], []).append((R.T @ (c - P), view_frame(P, cam) @ (c - P), az))
+                v = np.array([obj["vx"][k], obj["vy"][k], obj["vz"][k]])
+                yield cls[iid], c, P, R, T[f][:3, 3], v, bool(obj["moving"][k])
+
+
+def learn_offsets(
+    seq_dirs: list[Path], frame_step: int = 4, min_pixels: int = 300, progress: bool = True, depth: str = "stereo"
+) -> dict:
+    """Per class: the median offset of ``centroid`` from the true centre in the target frame (all
+    views and per view azimuth bin) and in the viewing frame; ``depth``: stereo | gt."""
+    per: dict[int, list[tuple]] = {}
+    for c_id, c, P, R, cam, _, _ in _samples(seq_dirs, frame_step, min_pixels, depth, progress):
+        per.setdefault(c_id, []).append((R.T @ (c - P), view_frame(P, cam) @ (c - P), view_azimuth(R, P, cam)))
     out = {}
     for c, v in sorted(per.items()):
         tgt = np.array([x[0] for x in v])
@@ -184,14 +192,58 @@ def learn_offsets(
     return out
 
 
+def evaluate_centres(
+    seq_dirs: list[Path],
+    offsets: dict,
+    depth: str = "gt",
+    heading: str = "moving",
+    frame_step: int = 3,
+    min_pixels: int = 50,
+) -> dict:
+    """Per-frame error of the centre model (``centroid`` + ``corrected_centre``) against the true
+    centres, on ground-truth masks, without any filtering: what the shape model alone allows.
+    heading: gt (every ground vehicle's true heading), moving (the velocity of moving ones, as
+    SLAM), none."""
+    if heading not in ("gt", "moving", "none"):
+        raise ValueError(f"heading must be gt, moving or none, got {heading!r}")
+    errs: dict[int, list[float]] = {}
+    for c_id, c, P, R, cam, v, moving in _samples(seq_dirs, frame_step, min_pixels, depth, False):
+        vel = {"gt": R[:, 0] * 5.0, "moving": v if moving else None, "none": None}[heading]
+        e = float(np.linalg.norm(corrected_centre(c, c_id, offsets, vel, cam) - P))
+        errs.setdefault(c_id, []).append(e)
+    allv = np.concatenate([np.array(v) for v in errs.values()]) if errs else np.zeros(0)
+    return {
+        "views": int(len(allv)),
+        "rmse_m": float(np.sqrt(np.mean(allv**2))) if len(allv) else None,
+        "median_m": float(np.median(allv)) if len(allv) else None,
+        "per_class_rmse_m": {int(k): float(np.sqrt(np.mean(np.square(v)))) for k, v in sorted(errs.items())},
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m perception.slam.shapes", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", required=True, help="dataset of `bfm dataset` (its train split is used)")
+    p.add_argument("--data", help="dataset of `bfm dataset` to learn from (its train split is used)")
     p.add_argument("--out", default=str(DEFAULT_OFFSETS))
     p.add_argument("--sequences", type=int, default=0, help="use only the first N training sequences (0 = all)")
     p.add_argument("--frame-step", type=int, default=4)
     p.add_argument("--depth", choices=("stereo", "gt"), default="stereo", help="depth the centres are measured on")
+    p.add_argument("--evaluate", nargs="+", metavar="SEQ", help="instead: score the centre model on these sequences")
+    p.add_argument("--offsets", default=str(DEFAULT_OFFSETS), help="with --evaluate: the offsets file to score")
+    p.add_argument("--heading", choices=("gt", "moving", "none"), default="moving", help="with --evaluate")
     a = p.parse_args(argv)
+    if a.evaluate:
+        if not Path(a.offsets).exists():
+            p.error(f"--offsets {a.offsets}: no such file (learn one with --data DIR --out PATH)")
+        offsets = load_offsets(a.offsets)
+        r = evaluate_centres([Path(x) for x in a.evaluate], offsets, a.depth, a.heading, a.frame_step)
+        per = ", ".join(f"{fmt.CLASSES.get(c, c)} {v:.2f}" for c, v in r["per_class_rmse_m"].items())
+        print(
+            f"centre model ({a.depth} depth, heading {a.heading}) on {r['views']} views: RMSE {r['rmse_m']:.2f} m, "
+            f"median {r['median_m']:.2f} m; per class: {per}"
+        )
+        return 0
+    if not a.data:
+        p.error("give --data DIR to learn offsets, or --evaluate SEQ... to score them")
     seqs = sorted(d for d in (Path(a.data) / "train").iterdir() if (d / "meta.json").exists())
     if not seqs:
         print(f"{a.data}/train holds no sequences: build one with `bfm dataset`", file=sys.stderr)

@@ -134,3 +134,24 @@ def test_window_with_object_terms_estimates_target_motion(long_seq):
         assert np.degrees(np.arccos(np.clip((np.trace(H[:3, :3]) - 1) / 2, -1, 1))) < 10
     speeds = [np.linalg.norm(t.filter.velocity) for t in slam.tracker.tracks.values() if t.filter is not None]
     assert max(speeds) < 2 * float(np.hypot(obj["vx"], obj["vy"]).max()) + 1.0
+
+
+def test_object_stereo_beats_sgm_inside_gt_masks(seq_dir):
+    from perception.stereo.refine import measure
+
+    r = measure(str(seq_dir), frame_step=2)
+    assert r["masks"] >= 5
+    assert r["refined"]["disparity_median_abs_px"] < 0.7 * r["sgm"]["disparity_median_abs_px"]
+
+
+def test_shape_offsets_learn_and_score_on_a_generated_sequence(seq_dir, tmp_path):
+    from perception.slam.shapes import evaluate_centres, learn_offsets, load_offsets
+
+    classes = learn_offsets([seq_dir], frame_step=2, min_pixels=100, progress=False, depth="stereo")
+    assert classes and all(len(v["azimuth_offsets_m"]) == 8 and len(v["view_offset_m"]) == 3 for v in classes.values())
+    path = tmp_path / "offsets.json"
+    path.write_text(__import__("json").dumps({"classes": classes}))
+    with_offsets = evaluate_centres([seq_dir], load_offsets(path), depth="stereo", heading="moving", frame_step=2)
+    without = evaluate_centres([seq_dir], {}, depth="stereo", heading="moving", frame_step=2)
+    assert with_offsets["views"] == without["views"] > 0
+    assert with_offsets["rmse_m"] < 0.7 * without["rmse_m"]  # measured 0.69 vs 1.38 m

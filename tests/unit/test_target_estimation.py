@@ -160,3 +160,30 @@ def test_reidentification_refuses_the_wrong_class_and_far_targets():
         assoc = slam.tracker.associate(12, masks, None)
         slam._reidentify(12, 1.2, assoc, masks, {5: cls}, depth)
         assert assoc[5].id != 1 and slam.reids == 0
+
+
+def test_corrected_centre_uses_the_view_azimuth_bin_or_the_viewing_frame():
+    from perception.slam.shapes import AZIMUTH_BINS, corrected_centre
+
+    az = np.zeros((AZIMUTH_BINS, 3))
+    az[0] = [1.5, 0.0, 0.1]  # seen from the front: the visible centre is 1.5 m ahead
+    az[1] = [0.5, 0.0, 0.1]
+    az[4] = [-2.0, 0.0, 0.1]  # seen from behind: 2 m behind
+    offsets = {8: {"offset": np.array([0.0, 0.0, 0.1]), "view": np.array([-0.4, 0.2, 0.1]), "azimuth": az}}
+    c = np.array([10.0, 5.0, 1.0])
+    v = np.array([0.0, 3.0, 0.0])  # heading +y
+    front = corrected_centre(c, 8, offsets, v, cam=c + [0.0, 30.0, 0.0])  # camera ahead of it
+    np.testing.assert_allclose(front, c - [0.0, 1.5, 0.1], atol=1e-9)
+    back = corrected_centre(c, 8, offsets, v, cam=c + [0.0, -30.0, 0.0])
+    np.testing.assert_allclose(back, c - [0.0, -2.0, 0.1], atol=1e-9)
+    # half-way between the bins at 0 and 45 deg: the mean of their offsets
+    half = np.deg2rad(22.5)
+    mid = corrected_centre(c, 8, offsets, v, cam=c + 30.0 * np.array([-np.sin(half), np.cos(half), 0.0]))
+    np.testing.assert_allclose(mid, c - [0.0, 1.0, 0.1], atol=1e-9)
+    # parked (no heading): the viewing-frame offset, along the ray from the camera, left, up
+    parked = corrected_centre(c, 8, offsets, None, cam=c - [30.0, 0.0, 0.0])
+    np.testing.assert_allclose(parked, c - [-0.4, 0.2, 0.1], atol=1e-9)
+    # an unknown class is left alone; an old file (target-frame offset only) corrects z without heading
+    np.testing.assert_allclose(corrected_centre(c, 3, offsets, None, cam=c), c)
+    old = {8: {"offset": np.array([1.0, 0.0, 0.3]), "view": None, "azimuth": None}}
+    np.testing.assert_allclose(corrected_centre(c, 8, old, None, cam=c - [30.0, 0.0, 0.0]), c - [0.0, 0.0, 0.3])
