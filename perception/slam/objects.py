@@ -36,6 +36,7 @@ class Track:
     last_mask: np.ndarray | None = None
     last_frame: int = -1
     filter: CVFilter | None = None
+    hits: int = 0  # position measurements the filter took
 
     @property
     def class_id(self) -> int:

@@ -88,6 +88,11 @@ class SlamConfig:
     # occlusion longer than the mask gap): it takes the track of the same class whose filter
     # predicts it within the chi-square gate, if that track was last seen at most this many frames ago
     reid_frames: int = 30
+    # a track enters the output and the online estimate once its filter has taken this many
+    # position measurements: short tracks of spurious or fragmentary detections stay out
+    # (measured with learned priors, convoy target RMSE 2.68 -> 2.53 m, no change on GT priors;
+    # an innovation gate on the measurements was tried too and made learned priors worse)
+    min_hits: int = 3
     # per-class offsets of the visible centre from the target's centre, learned on the training
     # split (perception/slam/shapes.py); "" = none
     class_offsets: str = str(DEFAULT_OFFSETS)
@@ -317,6 +322,7 @@ class DynamicSLAM:
                 "moving": bool(r[10]),
             }
             for r in self.rows.last(k)
+            if self.tracker.tracks[r[2]].hits >= self.cfg.min_hits
         ]
         return FrameEstimate(k, self.t_ns[k], self.X[k], k in self.lost, targets)
 
@@ -548,6 +554,7 @@ class DynamicSLAM:
             if track.filter is None:
                 track.filter = CVFilter(c, sigma)
             track.filter.update(t_s, c, sigma, bool(moving) if tests else None)
+            track.hits += 1
             vel = self.object_velocity.pop(track.id, None)
             if vel is not None and moving:
                 track.filter.update_velocity(*vel)
@@ -621,6 +628,8 @@ class DynamicSLAM:
         fmt.write_tum(out / "trajectory.tum", np.array(self.t_ns, np.int64), np.array(self.X))
         rows = []
         for r in self.rows.all():  # class by vote over the whole track
+            if self.tracker.tracks[r[2]].hits < self.cfg.min_hits:
+                continue  # never confirmed
             r = list(r)
             r[3] = self.tracker.tracks[r[2]].class_id
             rows.append([*r[:4], *(f"{x:.6f}" for x in r[4:10]), r[10]])

@@ -187,3 +187,20 @@ def test_corrected_centre_uses_the_view_azimuth_bin_or_the_viewing_frame():
     np.testing.assert_allclose(corrected_centre(c, 3, offsets, None, cam=c), c)
     old = {8: {"offset": np.array([1.0, 0.0, 0.3]), "view": None, "azimuth": None}}
     np.testing.assert_allclose(corrected_centre(c, 8, old, None, cam=c - [30.0, 0.0, 0.0]), c - [0.0, 0.0, 0.3])
+
+
+def test_only_confirmed_tracks_reach_the_map_and_the_online_estimate(tmp_path):
+    from sim import format as fmt
+
+    slam = _slam()
+    slam.t_ns = [0]
+    for tid, hits in ((1, 5), (2, 1)):  # a confirmed track and a one-frame blip
+        tr = Track(tid)
+        tr.votes[8] += hits
+        tr.hits = hits
+        slam.tracker.tracks[tid] = tr
+        slam.rows.append([0, 0, tid, 8, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 0])
+    assert [t["id"] for t in slam.estimate(0).targets] == [1]
+    slam.write(tmp_path, {"frames": 1, "lost": [], "fps": 1.0, "seconds": 1.0}, {})
+    rows = fmt.Run(tmp_path).targets()
+    assert rows["track_id"].tolist() == [1]
