@@ -6,8 +6,10 @@ points of frame k-1 are carried to frame k by the dense flow (eq. 4) and snapped
 keypoints; the camera pose comes from PnP + RANSAC, refined by Levenberg-Marquardt on SE(3)
 with, in loose IMU mode, a soft prior from the GTSAM-preintegrated IMU prediction. A frame whose
 visual tracking fails is reported lost and carried by the IMU (or a constant-velocity model).
-Targets: the scene-flow moving test (eq. 7), persistent tracks, class by vote, world position
-and velocity.
+Targets: the scene-flow moving test (eq. 7), persistent tracks (mask overlap under the flow,
+then re-identification by the filters' predictions), class by vote, world position (depth from
+the object stereo of perception/stereo/refine.py) and velocity; a track is reported once confirmed
+by 3 measurements, and the map's states are smoothed over a fixed lag.
 
 Modes: ``full`` (masks, flow, IMU, targets) and ``static`` (the static-world baseline in the
 spirit of ORB-SLAM2 stereo: descriptor matching only, no masks, no flow, no IMU, no targets).
