@@ -196,6 +196,9 @@ def cmd_slam(a: argparse.Namespace) -> int:
         use_masks=not a.no_masks,
         backend=a.backend,
         object_motion=a.object_motion,
+        object_stereo=not a.no_object_stereo,
+        target_lag=a.target_lag,
+        reid_frames=a.reid_frames,
     )
     r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite, feed=a.feed)
     ms = r["timing"]["per_stage_ms"]
@@ -368,6 +371,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sl.add_argument("--no-flow", action="store_true", help="ablation: descriptor matching instead of flow")
     sl.add_argument("--no-masks", action="store_true", help="ablation: no instance masks (no targets)")
+    sl.add_argument(
+        "--no-object-stereo", action="store_true", help="ablation: targets' depth from SGM, not a plane per mask"
+    )
+    sl.add_argument(
+        "--target-lag", type=int, default=15, metavar="N", help="frames the map's target states are smoothed (0 = off)"
+    )
+    sl.add_argument(
+        "--reid-frames", type=int, default=30, metavar="N", help="how long a lost target's track may be taken up again"
+    )
     sl.add_argument("--feed", metavar="HOST:PORT", help="publish a JSON line per frame to local subscribers")
     sl.add_argument("--overwrite", action="store_true")
     sl.add_argument("--quiet", action="store_true")

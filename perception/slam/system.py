@@ -115,6 +115,9 @@ class SlamConfig:
             raise ValueError(f"backend must be window or none, got {self.backend!r}")
         if self.imu not in ("loose", "tight", "off"):
             raise ValueError(f"imu must be loose, tight or off, got {self.imu!r}")
+        for name in ("target_lag", "reid_frames", "min_hits"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
         if self.mode == "static":
             return SlamConfig(**{**asdict(self), "imu": "off", "use_flow": False, "use_masks": False})
         if self.imu == "tight" and self.backend != "window":

@@ -204,3 +204,11 @@ def test_only_confirmed_tracks_reach_the_map_and_the_online_estimate(tmp_path):
     slam.write(tmp_path, {"frames": 1, "lost": [], "fps": 1.0, "seconds": 1.0}, {})
     rows = fmt.Run(tmp_path).targets()
     assert rows["track_id"].tolist() == [1]
+
+
+def test_negative_target_settings_are_refused_with_the_setting_named():
+    import pytest
+
+    for name in ("target_lag", "reid_frames", "min_hits"):
+        with pytest.raises(ValueError, match=name):
+            SlamConfig(**{name: -1}).resolved()
