@@ -140,7 +140,8 @@ class ObjectStereo:
             scale = 1.4826 * np.median(np.abs(r)) + 1e-3
             w = np.minimum(1.0, 2.0 * scale / np.maximum(np.abs(r), 1e-9))
             H = (J * w[:, None]).T @ J
-            if H[0, 0] < 1e-3 or np.linalg.cond(H) > 1e8:
+            ev = np.linalg.eigvalsh(H)
+            if H[0, 0] < 1e-3 or ev[0] < 1e-8 * ev[-1]:
                 return None  # textureless: nothing pins the disparity
             step = -np.linalg.solve(H, (J * w[:, None]).T @ r)
             theta = theta + step
