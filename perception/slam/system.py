@@ -9,7 +9,7 @@ visual tracking fails is reported lost and carried by the IMU (or a constant-vel
 Targets: the scene-flow moving test (eq. 7), persistent tracks (mask overlap under the flow,
 then re-identification by the filters' predictions), class by vote, world position (depth from
 the object stereo of perception/stereo/refine.py) and velocity; a track is reported once confirmed
-by 3 measurements, and the map's states are smoothed over a fixed lag.
+by 5 measurements, and the map's states are smoothed over a fixed lag.
 
 Modes: ``full`` (masks, flow, IMU, targets) and ``static`` (the static-world baseline in the
 spirit of ORB-SLAM2 stereo: descriptor matching only, no masks, no flow, no IMU, no targets).
@@ -91,10 +91,11 @@ class SlamConfig:
     # predicts it within the chi-square gate, if that track was last seen at most this many frames ago
     reid_frames: int = 30
     # a track enters the output and the online estimate once its filter has taken this many
-    # position measurements: short tracks of spurious or fragmentary detections stay out
-    # (measured with learned priors, convoy target RMSE 2.68 -> 2.53 m, no change on GT priors;
-    # an innovation gate on the measurements was tried too and made learned priors worse)
-    min_hits: int = 3
+    # position measurements: short tracks of spurious or fragmentary detections stay out. Target
+    # RMSE with learned priors, 0 / 3 / 5 hits: urban 4.57 / 4.57 / 3.51 m, convoy 2.68 / 2.53 /
+    # 1.80 m (default 1.54 / 1.54 / 1.52, air-threat 3.91 / 3.92 / 3.98); GT priors convoy 0.88 ->
+    # 0.86 m with 5. An innovation gate on the measurements was tried and made learned priors worse
+    min_hits: int = 5
     # per-class offsets of the visible centre from the target's centre, learned on the training
     # split (perception/slam/shapes.py); "" = none
     class_offsets: str = str(DEFAULT_OFFSETS)

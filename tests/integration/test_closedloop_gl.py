@@ -97,12 +97,12 @@ def test_perception_wrapper_adds_the_estimate_to_the_observation(tmp_path):
 
     from perception.online import PerceptionWrapper
 
-    env = gymnasium.make("bfm/Recon-v0", scenario="default", size=(320, 240), record=str(tmp_path / "s"), max_steps=3)
+    env = gymnasium.make("bfm/Recon-v0", scenario="default", size=(320, 240), record=str(tmp_path / "s"), max_steps=8)
     live = PerceptionWrapper(env, priors="gt")
     obs, info = live.reset(seed=0)
     assert live.observation_space.contains(obs)
     np.testing.assert_allclose(obs["pose_estimate"], np.eye(4))
-    for _ in range(3):
+    for _ in range(5):  # a track is reported once confirmed by 5 measurements (SlamConfig.min_hits)
         obs, *_ = live.step(np.array([0.4, 0.0], np.float32))
         assert live.observation_space.contains(obs)
     valid = obs["targets"][obs["targets"][:, 9] == 1]
