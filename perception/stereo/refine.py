@@ -69,14 +69,18 @@ class ObjectStereo:
     ) -> tuple[np.ndarray, float, float] | None:
         """(a, b, c), u_c, v_c of the disparity plane of ``mask`` fitted from ``d0`` (px), or None
         when the mask is too small, its texture does not constrain the fit, or the fit runs away."""
+        crop = self._crop(mask, occluders)
+        return self._plane(*crop, d0) if crop is not None else None
+
+    def _crop(self, mask: np.ndarray, occluders: np.ndarray | None):
+        """(mask crop, y0, x0, occluder crop) around the mask's bounding box, or None if empty."""
         box = bbox(mask, self.p.occluder_px + 2)
         if box is None:
             return None
         y0, y1, x0, x1 = box
-        occ = occluders[y0:y1, x0:x1] if occluders is not None else None
-        return self._plane(mask[y0:y1, x0:x1], y0, x0, d0, occ)
+        return mask[y0:y1, x0:x1], y0, x0, (occluders[y0:y1, x0:x1] if occluders is not None else None)
 
-    def _plane(self, mc: np.ndarray, y0: int, x0: int, d0: float, occ: np.ndarray | None):
+    def _plane(self, mc: np.ndarray, y0: int, x0: int, occ: np.ndarray | None, d0: float):
         """plane() on a crop ``mc`` of the mask whose top-left pixel is (x0, y0)."""
         p = self.p
         fit_mask = cv2.erode(mc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
@@ -158,15 +162,11 @@ class ObjectStereo:
 
     def disparity(self, mask: np.ndarray, d0: float, occluders: np.ndarray | None = None) -> np.ndarray | None:
         """The fitted plane's disparity at every pixel of ``mask`` (np.nonzero order), or None."""
-        box = bbox(mask, self.p.occluder_px + 2)
-        if box is None:
-            return None
-        y0, y1, x0, x1 = box
-        occ = occluders[y0:y1, x0:x1] if occluders is not None else None
-        return self._disparity(mask[y0:y1, x0:x1], y0, x0, d0, occ)
+        crop = self._crop(mask, occluders)
+        return self._disparity(*crop, d0) if crop is not None else None
 
-    def _disparity(self, mc, y0, x0, d0, occ) -> np.ndarray | None:
-        fit = self._plane(mc, y0, x0, d0, occ)
+    def _disparity(self, mc, y0, x0, occ, d0) -> np.ndarray | None:
+        fit = self._plane(mc, y0, x0, occ, d0)
         if fit is None:
             return None
         theta, uc, vc = fit
@@ -217,7 +217,7 @@ def refine_mask_depth(
         d0 = float(np.median(fx_baseline / z))
         ring = cv2.dilate(mc.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & ~mc
         occ = ring & (dc > 0) & (dc < 0.92 * fx_baseline / d0)  # nearer than the target by 8 %
-        d = ost._disparity(mc, y0, x0, d0, occ)
+        d = ost._disparity(mc, y0, x0, occ, d0)
         if d is None:
             continue
         out[y0:y1, x0:x1][mc] = (fx_baseline / d).astype(out.dtype)
