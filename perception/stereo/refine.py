@@ -107,11 +107,11 @@ class ObjectStereo:
         my = ys.astype(np.float32)[None]
         W = self.L.shape[1]
 
-        def residual(theta, sel=slice(None)):
-            mx = (xs[sel] - A[sel] @ theta).astype(np.float32)
+        def residual(theta):
+            mx = (xs - A @ theta).astype(np.float32)
             inside = (mx >= 1.0) & (mx <= W - 2.0)
-            Rv = cv2.remap(self.R, mx[None], my[:, sel], cv2.INTER_LINEAR)[0]
-            return Rv - Lv[sel], mx, inside
+            Rv = cv2.remap(self.R, mx[None], my, cv2.INTER_LINEAR)[0]
+            return Rv - Lv, mx, inside
 
         def cost(r, s):  # Huber
             a = np.abs(r)
@@ -123,17 +123,15 @@ class ObjectStereo:
         # a coarse search of the constant disparity first: on weakly textured targets the cost is
         # flat enough that Gauss-Newton from SGM's start stalls short of the minimum
         sub = slice(None, None, max(1, len(xs) // p.search_pixels))
-        best, best_cost = float(d0), np.inf
-        for d in np.arange(max(d0 - p.search_px, p.min_disparity_px), d0 + p.search_px + 1e-9, p.search_step_px):
-            t = np.zeros(n_par)
-            t[0] = d
-            r, _, ins = residual(t, sub)
-            if ins.sum() >= min(p.min_pixels, len(ins)):
-                c = float(np.mean(np.abs(r[ins])))
-                if c < best_cost:
-                    best, best_cost = float(d), c
+        cand = np.arange(max(d0 - p.search_px, p.min_disparity_px), d0 + p.search_px + 1e-9, p.search_step_px)
+        mx = (xs[sub][None, :] - cand[:, None]).astype(np.float32)  # every candidate in one remap
+        my_all = np.broadcast_to(my[:, sub], mx.shape).astype(np.float32)
+        r = np.abs(cv2.remap(self.R, mx, my_all, cv2.INTER_LINEAR) - Lv[sub][None, :])
+        ins = (mx >= 1.0) & (mx <= W - 2.0)
+        n_in = ins.sum(1)
+        c = np.where(n_in >= min(p.min_pixels, mx.shape[1]), (r * ins).sum(1) / np.maximum(n_in, 1), np.inf)
         theta = np.zeros(n_par)
-        theta[0] = best
+        theta[0] = float(cand[int(np.argmin(c))]) if np.isfinite(c).any() else float(d0)
         for _ in range(p.iterations):
             r, mx, inside = residual(theta)
             if inside.sum() < p.min_pixels:
