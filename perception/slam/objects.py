@@ -199,16 +199,19 @@ class CVFilter:
         self.t = None
         self.predicted = None  # (F, x, P) of the last prediction, for the smoother
 
+    def predict(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(F, x, P) of the state predicted to time t (s), the filter itself unchanged."""
+        dt = max(t - self.t, 1e-6)
+        F = np.eye(6)
+        F[:3, 3:] = np.eye(3) * dt
+        G = np.vstack([np.eye(3) * 0.5 * dt * dt, np.eye(3) * dt])
+        return F, F @ self.x, F @ self.P @ F.T + G @ G.T * self.q
+
     def update(self, t: float, z: np.ndarray, sigma: float, moving: bool | None) -> None:
         """moving: the moving test's verdict (None = not tested yet: the velocity stays free)."""
         self.predicted = None
         if self.t is not None:
-            dt = max(t - self.t, 1e-6)
-            F = np.eye(6)
-            F[:3, 3:] = np.eye(3) * dt
-            G = np.vstack([np.eye(3) * 0.5 * dt * dt, np.eye(3) * dt])
-            self.x = F @ self.x
-            self.P = F @ self.P @ F.T + G @ G.T * self.q
+            F, self.x, self.P = self.predict(t)
             self.predicted = (F, self.x.copy(), self.P.copy())
         self.t = t
         if moving and not getattr(self, "_was_moving", True):  # it started to move: free the velocity
@@ -265,22 +268,19 @@ class LagSmoother:
         self.hist: dict[int, list[dict]] = {}
 
     def add(self, tid: int, row: int, f: CVFilter) -> list[tuple[int, np.ndarray]]:
+        out = []
+        if self.hist.get(tid) and f.predicted is None:  # no prediction links it to the last state
+            out = self._finish(tid)
         h = self.hist.setdefault(tid, [])
-        if h and f.predicted is not None:
+        if h:
             F, xp, Pp = f.predicted
             h[-1]["C"] = h[-1]["P"] @ F.T @ np.linalg.pinv(Pp)
             h[-1]["x_next_pred"] = xp
-        elif h:  # no prediction links them (cannot happen with one filter per track): restart
-            out = self._finish(tid)
-            h = self.hist.setdefault(tid, [])
-            h.append({"row": row, "x": f.x.copy(), "P": f.P.copy()})
-            return out
         h.append({"row": row, "x": f.x.copy(), "P": f.P.copy()})
         if len(h) > self.lag:
             xs = self._backward(h)
-            e = h.pop(0)
-            return [(e["row"], xs[0])]
-        return []
+            out.append((h.pop(0)["row"], xs[0]))
+        return out
 
     @staticmethod
     def _backward(h: list[dict]) -> list[np.ndarray]:

@@ -602,12 +602,8 @@ class DynamicSLAM:
             for b, tr in enumerate(cands):
                 if tr.class_id != cls[tag]:
                     continue
-                f = tr.filter
-                dt = t_s - f.t
-                F = np.eye(6)
-                F[:3, 3:] = np.eye(3) * dt
-                x, P = F @ f.x, F @ f.P @ F.T
-                S = P[:3, :3] + np.eye(3) * (sigma**2 + f.q * dt**4 / 4)
+                _, x, P = tr.filter.predict(t_s)
+                S = P[:3, :3] + np.eye(3) * sigma**2
                 y = c - x[:3]
                 d2 = float(y @ np.linalg.solve(S, y))
                 if d2 < 16.3:  # chi-square, 3 dof, 99.9 %
