@@ -37,8 +37,9 @@ class RefineParams:
     max_shift_px: float = 2.0  # a fit that moves further than this from the SGM start is refused
     min_disparity_px: float = 0.3
     # both images are smoothed first: linear interpolation of a sharp image favours integer
-    # shifts (pixel locking); measured median error on the four scenarios' GT masks, sigma 0 / 0.4 /
-    # 0.8 / 1.2 px: convoy 0.023 / 0.026 / 0.016 / 0.023, air-threat 0.074 / 0.065 / 0.022 / 0.035
+    # shifts (pixel locking); median error in GT masks, sigma 0 / 0.4 / 0.8 / 1.2 px (`python -m
+    # perception.stereo.refine SEQ --blur-sigma S`): convoy 0.025 / 0.018 / 0.017 / 0.020 px,
+    # air-threat 0.074 / 0.054 / 0.026 / 0.033 px
     blur_sigma_px: float = 0.8
     search_px: float = 1.5  # coarse search of the constant disparity, +- this around the SGM start
     search_step_px: float = 0.1
@@ -223,7 +224,7 @@ def refine_mask_depth(
     return out, done
 
 
-def measure(seq_dir: str, frame_step: int = 3, min_pixels: int = 50) -> dict:
+def measure(seq_dir: str, frame_step: int = 3, min_pixels: int = 50, params: RefineParams | None = None) -> dict:
     """Median-disparity error inside ground-truth masks, SGM alone and refined (px and m)."""
     from perception.stereo.sgm import SGMStereo
     from sim import format as fmt
@@ -243,7 +244,7 @@ def measure(seq_dir: str, frame_step: int = 3, min_pixels: int = 50) -> dict:
         left, right = seq.rgb(f, 0), seq.rgb(f, 1)
         depth = sgm(left, right)
         masks = {int(obj["instance_id"][k]): inst == int(obj["instance_id"][k]) for k in rows}
-        ref, done = refine_mask_depth(depth, left, right, masks, fb)
+        ref, done = refine_mask_depth(depth, left, right, masks, fb, params)
         for tag, m in masks.items():
             ok = m & (gt > 0) & (depth > 0)  # SGM's valid pixels
             if ok.sum() < 5:
@@ -271,9 +272,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m perception.stereo.refine", description=__doc__.split("\n\n")[0])
     ap.add_argument("seq", nargs="+", help="generated sequences with ground truth")
     ap.add_argument("--frame-step", type=int, default=3)
+    ap.add_argument("--blur-sigma", type=float, default=RefineParams.blur_sigma_px, help="pre-blur of both images, px")
     a = ap.parse_args(argv)
     for s in a.seq:
-        r = measure(s, a.frame_step)
+        r = measure(s, a.frame_step, params=RefineParams(blur_sigma_px=a.blur_sigma))
         print(f"{s}: {r['masks']} masks ({r['refused']} kept SGM)")
         for name in ("sgm", "refined"):
             v = r[name]
