@@ -199,6 +199,7 @@ def cmd_slam(a: argparse.Namespace) -> int:
         object_stereo=not a.no_object_stereo,
         target_lag=a.target_lag,
         reid_frames=a.reid_frames,
+        **({"body_templates": ""} if a.no_body_fit else {}),
     )
     r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite, feed=a.feed)
     ms = r["timing"]["per_stage_ms"]
@@ -373,6 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument("--no-masks", action="store_true", help="ablation: no instance masks (no targets)")
     sl.add_argument(
         "--no-object-stereo", action="store_true", help="ablation: targets' depth from SGM, not a plane per mask"
+    )
+    sl.add_argument(
+        "--no-body-fit", action="store_true", help="ablation: targets' centres from the visible points, no body model"
     )
     sl.add_argument(
         "--target-lag", type=int, default=15, metavar="N", help="frames the map's target states are smoothed (0 = off)"

@@ -39,6 +39,9 @@ class Track:
     last_frame: int = -1
     filter: CVFilter | None = None
     hits: int = 0  # position measurements the filter took
+    yaw: float | None = None  # heading (rad, world) of the last body fit that searched for it
+    yaw_fits: int = 0  # consecutive searching body fits that agreed on that heading
+    body_offset: np.ndarray | None = None  # last body fit minus its centroid estimate (m)
 
     @property
     def class_id(self) -> int:
@@ -207,8 +210,9 @@ class CVFilter:
         G = np.vstack([np.eye(3) * 0.5 * dt * dt, np.eye(3) * dt])
         return F, F @ self.x, F @ self.P @ F.T + G @ G.T * self.q
 
-    def update(self, t: float, z: np.ndarray, sigma: float, moving: bool | None) -> None:
-        """moving: the moving test's verdict (None = not tested yet: the velocity stays free)."""
+    def update(self, t: float, z: np.ndarray, sigma: float, moving: bool | None, cov: np.ndarray | None = None) -> None:
+        """moving: the moving test's verdict (None = not tested yet: the velocity stays free);
+        cov: the measurement's 3x3 covariance (default sigma^2 I)."""
         self.predicted = None
         if self.t is not None:
             F, self.x, self.P = self.predict(t)
@@ -223,7 +227,7 @@ class CVFilter:
             self.P[:, 3:] = 0.0
             self.P[3:, 3:] = np.eye(3) * 1e-6
         H = np.hstack([np.eye(3), np.zeros((3, 3))])
-        S = H @ self.P @ H.T + np.eye(3) * sigma**2
+        S = H @ self.P @ H.T + (np.eye(3) * sigma**2 if cov is None else cov)
         Kg = self.P @ H.T @ np.linalg.inv(S)
         self.x = self.x + Kg @ (z - H @ self.x)
         self.P = (np.eye(6) - Kg @ H) @ self.P

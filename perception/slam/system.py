@@ -36,6 +36,7 @@ import numpy as np
 from perception.priors import FilePriors, FramePriors, GTPriors, PriorsSource
 from perception.slam import frontend as fe
 from perception.slam.backend import WindowFrame, WindowSmoother
+from perception.slam.bodies import DEFAULT_TEMPLATES, fit_body, heading_yaws, load_templates
 from perception.slam.imu import (
     ImuStream,
     combined_params,
@@ -59,6 +60,23 @@ from perception.stereo.refine import refine_mask_depth
 from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
 from sim.geometry import inv_T
+
+BODY_MAX_SHIFT_M = 3.0  # a body fit farther than this from the centroid estimate is not trusted
+# the filter's noise of a body-fit centre across the viewing ray (m). Per frame the fit errs by
+# ~0.2-0.3 m across the ray, but the errors are correlated over frames; target RMSE (GT priors)
+# for 0.5 / 1.0 m / the isotropic centroid noise: default 0.74 / 0.79 / 0.90 m, convoy 0.56 / 0.56 /
+# 0.54 m, urban 1.59 / 1.52 / 1.52 m, air-threat 3.84 / 3.65 / 3.77 m, velocity RMSE default 0.55 /
+# 0.46 / 0.49 m/s, air-threat 3.17 / 2.97 / 3.46 m/s
+BODY_SIGMA_M = 1.0
+
+
+def body_covariance(ray: np.ndarray, fx: float, baseline_m: float, dsig: float) -> np.ndarray:
+    """World covariance of a body-fit centre seen along ``ray`` (camera to centre, world): the
+    centroid's noise along the ray (position_sigma_m: stereo depth), BODY_SIGMA_M across it."""
+    d = float(np.linalg.norm(ray))
+    u = ray / max(d, 1e-9)
+    along = position_sigma_m(d, fx, baseline_m, dsig)
+    return BODY_SIGMA_M**2 * np.eye(3) + (along**2 - BODY_SIGMA_M**2) * np.outer(u, u)
 
 
 @dataclass
@@ -96,9 +114,19 @@ class SlamConfig:
     # 1.80 m (default 1.54 / 1.54 / 1.52, air-threat 3.91 / 3.92 / 3.98); GT priors convoy 0.88 ->
     # 0.86 m with 5. An innovation gate on the measurements was tried and made learned priors worse
     min_hits: int = 5
+    # a confirmed track refuses a position measurement whose innovation exceeds this chi-square
+    # value (3 dof; 0 = no gate): a mask that merged two targets or took in another one. Target RMSE
+    # with learned priors, no gate / 16.3 / 30: convoy 3.47 / 2.52 / 2.71 m, urban 3.88 / 3.51 /
+    # 3.47 m, default 1.33 / 1.67 / 1.33 m, air-threat 3.83 / 3.36 / 3.83 m; GT priors unchanged by 30
+    target_gate: float = 30.0
     # per-class offsets of the visible centre from the target's centre, learned on the training
     # split (perception/slam/shapes.py); "" = none
     class_offsets: str = str(DEFAULT_OFFSETS)
+    # each target's centre from its class's whole body fitted to the mask and its depth
+    # (perception/slam/bodies.py: learned occupancy templates, render-and-compare), started from
+    # the offset-corrected centroid; "" = the centroid alone
+    body_templates: str = str(DEFAULT_TEMPLATES)
+    body_yaws: int = 8  # headings tried while a target's heading is unknown
     imu_prior_sigma_m: float = 0.05
     imu_prior_sigma_deg: float = 0.3
     map_every: int = 5
@@ -116,7 +144,7 @@ class SlamConfig:
             raise ValueError(f"backend must be window or none, got {self.backend!r}")
         if self.imu not in ("loose", "tight", "off"):
             raise ValueError(f"imu must be loose, tight or off, got {self.imu!r}")
-        for name in ("target_lag", "reid_frames", "min_hits"):
+        for name in ("target_lag", "reid_frames", "min_hits", "body_yaws", "target_gate"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
         if self.mode == "static":
@@ -192,6 +220,9 @@ class DynamicSLAM:
         self.moving: dict[int, list[bool]] = defaultdict(list)  # track id -> recent moving tests
         self.object_velocity: dict[int, tuple] = {}  # track id -> (velocity, sigma) of its last motion
         self.offsets = load_offsets(self.cfg.class_offsets) if self.cfg.class_offsets else {}
+        self.templates = load_templates(self.cfg.body_templates) if self.cfg.body_templates else {}
+        self.body_fits = 0  # target measurements placed by the body fit
+        self.gated = 0  # position measurements refused by the innovation gate
         self._prev: dict | None = None
         self._seconds = 0.0
 
@@ -550,16 +581,27 @@ class DynamicSLAM:
                 continue
             tests = self.moving.get(track.id, [])
             moving = int(sum(tests[-3:]) * 2 > len(tests[-3:])) if tests else 0
+            vel = track.filter.velocity if (track.filter is not None and moving) else None
             if self.offsets:
-                vel = track.filter.velocity if (track.filter is not None and moving) else None
                 c = corrected_centre(c, track.class_id, self.offsets, vel, self.X[-1][:3, 3])
-            sigma = position_sigma_m(
-                float(np.linalg.norm(c - self.X[-1][:3, 3])), self.K[0, 0], self.meta.baseline_m,
-                disparity_sigma_px=0.08 if tag in self._refined else 0.25,
-            )  # fmt: skip
+            dist = float(np.linalg.norm(c - self.X[-1][:3, 3]))
+            dsig = 0.08 if tag in self._refined else 0.25
+            sigma = position_sigma_m(dist, self.K[0, 0], self.meta.baseline_m, disparity_sigma_px=dsig)
+            cov = None
+            fit = self._body(track, masks[tag], depth, c, vel)
+            if fit is not None:
+                c = fit
+                cov = body_covariance(c - self.X[-1][:3, 3], self.K[0, 0], self.meta.baseline_m, dsig)
+            if cfg.target_gate > 0 and track.hits >= cfg.min_hits and track.filter is not None:
+                _, xp, Pp = track.filter.predict(t_s)
+                S = Pp[:3, :3] + (np.eye(3) * sigma**2 if cov is None else cov)
+                y = c - xp[:3]
+                if float(y @ np.linalg.solve(S, y)) > cfg.target_gate:
+                    self.gated += 1
+                    continue  # the track coasts on its prediction
             if track.filter is None:
                 track.filter = CVFilter(c, sigma)
-            track.filter.update(t_s, c, sigma, bool(moving) if tests else None)
+            track.filter.update(t_s, c, sigma, bool(moving) if tests else None, cov=cov)
             track.hits += 1
             vel = self.object_velocity.pop(track.id, None)
             if vel is not None and moving:
@@ -573,6 +615,34 @@ class DynamicSLAM:
             gone = [tid for tid in self.smoother.hist if k - self.tracker.tracks[tid].last_frame > self.tracker.max_gap]
             for row, x in self.smoother.end(gone):
                 self.rows.f[row] = x
+
+    def _body(self, track, mask: np.ndarray, depth: np.ndarray, c: np.ndarray, vel: np.ndarray | None):
+        """The centre of the track's class body fitted to its mask (bodies.py), or None (no
+        template, too small a mask, or a fit that wandered off). The heading: a moving target's
+        velocity (vehicles and aircraft alike head where they go); otherwise the heading the
+        track's earlier fits found, searched over ``body_yaws`` headings until three fits in a row
+        agreed on it (a target that stops keeps the heading it drove with)."""
+        tpl = self.templates.get(track.class_id)
+        if tpl is None:
+            return None
+        if vel is not None and np.hypot(vel[0], vel[1]) >= 1.0:
+            yaws = (float(np.arctan2(vel[1], vel[0])),)
+            track.yaw, track.yaw_fits = yaws[0], 3
+        elif track.yaw is not None and track.yaw_fits >= 3:
+            yaws = (track.yaw,)
+        else:
+            yaws = heading_yaws(self.cfg.body_yaws) + ((track.yaw,) if track.yaw is not None else ())
+        start = c + track.body_offset if track.body_offset is not None else c
+        fit = fit_body(tpl, mask, depth, self.K, self.X[-1], start, yaws)
+        if fit is None or np.linalg.norm(fit.centre - c) > BODY_MAX_SHIFT_M:
+            return None
+        if len(yaws) > 1:
+            same = track.yaw is not None and abs(np.angle(np.exp(1j * (fit.yaw - track.yaw)))) < 0.3
+            track.yaw_fits = track.yaw_fits + 1 if same else 1
+            track.yaw = fit.yaw
+        track.body_offset = fit.centre - c  # the next frame starts from it: a few iterations
+        self.body_fits += 1
+        return fit.centre
 
     def _reidentify(self, k: int, t_s: float, assoc: dict, masks: dict, cls: dict, depth: np.ndarray) -> None:
         """Give the masks that started a track this frame the track of a target lost within
@@ -648,6 +718,8 @@ class DynamicSLAM:
             "imu_initialised": self.imu_ready,
             "imu_window_optimisations": self.imu_windows,
             "target_reidentifications": self.reids,
+            "target_body_fits": self.body_fits,
+            "target_measurements_gated": self.gated,
             "timing": {"slam_fps": result["fps"], "seconds": result["seconds"], "per_stage_ms": timing},
             **extra,
         }

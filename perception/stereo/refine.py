@@ -46,6 +46,13 @@ class RefineParams:
     search_pixels: int = 600  # the coarse search uses about this many of the fit's pixels
     plane_min_pixels: int = 150  # smaller masks fit a constant disparity (a plane's tilt is unpinned)
     occluder_px: int = 2  # fit pixels this close to a nearer neighbour (an occluding edge) are dropped
+    # Gauss-Newton weights: Cauchy, 1 / (1 + (r / (k s))^2) with s the residuals' robust spread.
+    # Against Huber (k = 2, the earlier weights), disparity error RMS over the GT masks of the four
+    # benchmark scenes (`python -m perception.stereo.refine SEQ...`): convoy 0.059 -> 0.038 px,
+    # default 0.146 -> 0.088, urban 0.133 -> 0.134, air-threat 0.068 -> 0.068; and SLAM target RMSE
+    # (GT priors) default 1.08 -> 0.79 m, convoy 0.85 -> 0.56 m: the pixels that do not fit (an
+    # occluder's, a shading change) lose their say instead of pulling the plane
+    cauchy_k: float = 1.2
 
 
 def gray(img: np.ndarray) -> np.ndarray:
@@ -141,7 +148,7 @@ class ObjectStereo:
             r = r[inside]
             J = -Gv[inside, None] * A[inside]
             scale = 1.4826 * np.median(np.abs(r)) + 1e-3
-            w = np.minimum(1.0, 2.0 * scale / np.maximum(np.abs(r), 1e-9))
+            w = 1.0 / (1.0 + (r / (p.cauchy_k * scale)) ** 2)  # Cauchy
             H = (J * w[:, None]).T @ J
             ev = np.linalg.eigvalsh(H)
             if H[0, 0] < 1e-3 or ev[0] < 1e-8 * ev[-1]:

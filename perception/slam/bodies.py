@@ -1,0 +1,495 @@
+"""Whole-body target models: a learned occupancy template per class, fitted to each mask and its
+depth by render-and-compare.
+
+What the camera sees of a target is its near surface, clipped by occluders and the image border.
+The centre of those points (objects.centroid, corrected by the offsets of shapes.py) misses the
+target's centre by about a metre: a tank's gun swings the visible box, a half-hidden truck shows
+only its cab. This module places the class's whole body instead:
+
+- **Learning** (``learn_templates``): the surface points of every training view of a class (ground
+  truth masks, depth and target poses of the training split) are binned into voxels of the target
+  frame (x forward, y left, z up; the origin is the target's centre). A voxel is kept when it is
+  hit in several views and, counting the views whose rays pass through it to something farther
+  (space carving), it is occupied in at least half of the views that see it. Moving parts seen in
+  many poses (a turret's gun) are carved away; the hull stays.
+- **Fitting** (``fit_body``): for a candidate centre and heading the template is rendered into a
+  coarse grid over the mask (about one voxel per cell; z-buffer). Three residuals, all in metres:
+  mask cells the body does not cover pull it (silhouette coverage); body cells where the camera
+  sees past it (free space: farther background or sky) push it back; mask cells the body covers
+  compare the measured depth with the body's front surface. Cells the camera cannot judge (behind
+  an occluder, outside the image) constrain nothing, so a target cut by the image border or a ruin
+  is placed by what is visible. Gauss-Newton with Huber weights; a few iterations from the
+  centroid estimate. Without a known heading, several headings are tried and the best fit kept.
+
+    python -m perception.slam.bodies --data runs/data/shapes-v1          # learn, writes assets/models/
+    python -m perception.slam.bodies --evaluate runs/cache/convoy-*      # score per-frame centres
+
+Learning uses the training split only; the templates are small (a few thousand voxels a class).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "assets" / "models" / "target_templates.json"
+VOXEL_M = 0.1
+MIN_HITS = 3  # views a voxel must be seen in
+MIN_OCCUPANCY = 0.7  # share of the views that see it where it is occupied
+MIN_SWEPT = 0.1  # below MIN_OCCUPANCY but above this: swept by a moving part (a gun, a rack)
+CARVE_MARGIN_M = 0.3  # a ray passing this far beyond a voxel sees it empty
+OUTLIER_M = 1.5  # silhouette mismatches farther from the body than this are not its own
+PAD_M = 2.5  # the fit's grid leaves room for a start this far off (beyond it: unknown)
+
+
+@dataclass
+class BodyTemplate:
+    class_id: int
+    voxel_m: float
+    points: np.ndarray  # (N, 3) centres of the occupied voxels in the target frame, m
+    swept: np.ndarray | None = None  # (M, 3) voxels only sometimes occupied (moving parts' sweep)
+
+    @cached_property
+    def envelope(self) -> np.ndarray:
+        """Every voxel the body may occupy."""
+        return self.points if self.swept is None or not len(self.swept) else np.vstack([self.points, self.swept])
+
+    @cached_property
+    def radius_m(self) -> float:
+        return float(np.linalg.norm(self.envelope, axis=1).max()) if len(self.points) else 0.0
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# --------------------------------------------------------------------------- files
+def save_templates(path: str | Path, templates: dict[int, BodyTemplate], extra: dict) -> None:
+    blob = dict(extra)
+    blob["classes"] = {
+        str(c): {
+            "voxel_m": t.voxel_m,
+            # integer voxel coordinates: the file stays small and exact
+            "voxels": np.round(t.points / t.voxel_m - 0.5).astype(int).tolist(),
+            "swept_voxels": np.round((t.swept if t.swept is not None else np.zeros((0, 3))) / t.voxel_m - 0.5)
+            .astype(int)
+            .tolist(),
+        }
+        for c, t in sorted(templates.items())
+    }
+    Path(path).write_text(json.dumps(blob, separators=(",", ":")) + "\n")
+
+
+def load_templates(path: str | Path | None = DEFAULT_TEMPLATES) -> dict[int, BodyTemplate]:
+    """{class id: template}; empty when the file is absent."""
+    if path is None or not Path(path).exists():
+        return {}
+    blob = json.loads(Path(path).read_text())
+    out = {}
+    for k, v in blob["classes"].items():
+        s = float(v["voxel_m"])
+        out[int(k)] = BodyTemplate(
+            int(k),
+            s,
+            (np.asarray(v["voxels"], float).reshape(-1, 3) + 0.5) * s,
+            (np.asarray(v.get("swept_voxels", []), float).reshape(-1, 3) + 0.5) * s,
+        )
+    return out
+
+
+# --------------------------------------------------------------------------- learning
+def _view_points(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, T_w_c: np.ndarray) -> np.ndarray:
+    ys, xs = np.nonzero(mask & (depth > 0))
+    z = depth[ys, xs]
+    P = np.column_stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z])
+    return P @ T_w_c[:3, :3].T + T_w_c[:3, 3]
+
+
+def _project(P_w: np.ndarray, K: np.ndarray, T_w_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel u, v and depth z of world points."""
+    Pc = (P_w - T_w_c[:3, 3]) @ T_w_c[:3, :3]
+    z = Pc[:, 2]
+    zs = np.where(z > 1e-6, z, np.nan)
+    return K[0, 0] * Pc[:, 0] / zs + K[0, 2], K[1, 1] * Pc[:, 1] / zs + K[1, 2], z
+
+
+def _views(seq_dirs: list[Path], frame_step: int, min_pixels: int, progress: bool):
+    """(class id, mask, depth, K, T_world_cam, target pose T_world_target) of each training view."""
+    from sim import format as fmt
+    from sim.geometry import quat_to_rot
+
+    it = seq_dirs
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(seq_dirs, unit="seq", desc="templates", file=sys.stderr)
+    for sd in it:
+        seq = fmt.Sequence(sd)
+        obj = seq.objects()
+        T = seq.T_world_cam0
+        cls = seq.meta.class_of
+        for f in range(0, seq.n, frame_step):
+            rows = np.flatnonzero((obj["frame"] == f) & (obj["pixels"] >= min_pixels))
+            if not len(rows):
+                continue
+            inst, depth = seq.instance(f), seq.depth_m(f)
+            for k in rows:
+                iid = int(obj["instance_id"][k])
+                Tt = np.eye(4)
+                Tt[:3, :3] = quat_to_rot(np.array([obj["qw"][k], obj["qx"][k], obj["qy"][k], obj["qz"][k]]))
+                Tt[:3, 3] = [obj["x"][k], obj["y"][k], obj["z"][k]]
+                yield cls[iid], inst == iid, depth, seq.meta.K, T[f], Tt
+
+
+def learn_templates(views, voxel_m: float = VOXEL_M) -> tuple[dict[int, BodyTemplate], dict]:
+    """Templates per class, and per-class statistics (views, voxels), from ground-truth views:
+    ``views()`` gives a fresh iterator of (class id, mask, depth (m, 0 = sky), K, T_world_cam,
+    T_world_target) each time it is called (the views are read twice: hits, then carving)."""
+    hits: dict[int, dict[tuple, int]] = {}
+    nviews: dict[int, int] = {}
+    for c, mask, depth, _K, T, Tt in views():
+        P = (_view_points(mask, depth, _K, T) - Tt[:3, 3]) @ Tt[:3, :3]
+        keys, n = np.unique(np.floor(P / voxel_m).astype(np.int32), axis=0, return_counts=True)
+        h = hits.setdefault(c, {})
+        for key in map(tuple, keys):  # one hit per view and voxel
+            h[key] = h.get(key, 0) + 1
+        nviews[c] = nviews.get(c, 0) + 1
+    # the units are symmetric about their x-z plane: a voxel and its mirror (y -> -y) pool their views
+    for c, h in hits.items():
+        hits[c] = {k: n + h.get((k[0], -k[1] - 1, k[2]), 0) for k, n in h.items()}
+        for k, n in list(hits[c].items()):
+            hits[c].setdefault((k[0], -k[1] - 1, k[2]), n)
+    cand = {c: np.array([k for k, n in h.items() if n >= MIN_HITS], np.int32).reshape(-1, 3) for c, h in hits.items()}
+    nhit = {c: np.array([hits[c][tuple(k)] for k in cand[c]], float) for c in cand}
+    empty = {c: np.zeros(len(cand[c])) for c in cand}
+    for c, _mask, depth, K, T, Tt in views():
+        if not len(cand[c]):
+            continue
+        Pw = ((cand[c] + 0.5) * voxel_m) @ Tt[:3, :3].T + Tt[:3, 3]
+        u, v, z = _project(Pw, K, T)
+        H, W = depth.shape
+        ok = np.isfinite(u) & (u > -0.5) & (u < W - 0.5) & (v > -0.5) & (v < H - 0.5)
+        ui, vi = np.round(u[ok]).astype(int), np.round(v[ok]).astype(int)
+        d = depth[vi, ui]
+        seen_past = (d == 0) | (d > z[ok] + CARVE_MARGIN_M)
+        empty[c][np.flatnonzero(ok)[seen_past]] += 1
+    out, stats = {}, {}
+    for c in sorted(cand):
+        index = {tuple(k): i for i, k in enumerate(cand[c])}
+        mirror = np.array([index[(k[0], -k[1] - 1, k[2])] for k in cand[c]], np.int64)
+        occ = nhit[c] / np.maximum(nhit[c] + empty[c] + empty[c][mirror], 1)
+        keep = occ >= MIN_OCCUPANCY
+        swept = ~keep & (occ >= MIN_SWEPT)
+        out[c] = BodyTemplate(c, voxel_m, (cand[c][keep] + 0.5) * voxel_m, (cand[c][swept] + 0.5) * voxel_m)
+        stats[c] = {"views": nviews[c], "voxels": int(keep.sum()), "swept": int(swept.sum())}
+    return out, stats
+
+
+# --------------------------------------------------------------------------- fitting
+@dataclass
+class BodyFit:
+    centre: np.ndarray  # world, m
+    yaw: float  # rad, world
+    cost: float  # silhouette mismatch per mask cell + depth residual (m): lower is better
+    iterations: int
+
+
+def _huber_w(r: np.ndarray, k: float) -> np.ndarray:
+    a = np.abs(r)
+    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
+
+
+def _nearest(on: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column of the nearest `on` cell for every cell of a small boolean grid."""
+    src = np.where(on, 0, 255).astype(np.uint8)
+    _, lab = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    ys, xs = np.nonzero(on)
+    ry = np.zeros(lab.max() + 1, np.int64)
+    rx = np.zeros(lab.max() + 1, np.int64)
+    # labels of the zero pixels are numbered in row-major order of the zero pixels
+    order = lab[ys, xs]
+    ry[order], rx[order] = ys, xs
+    return ry[lab], rx[lab]
+
+
+class _Scene:
+    """The mask and depth around one target, on a grid of cells about a voxel wide."""
+
+    def __init__(self, mask, depth, K, T_w_c, radius_m: float, voxel_m: float):
+        ys, xs = np.nonzero(mask & (depth > 0))
+        self.ok = len(xs) >= 10
+        if not self.ok:
+            return
+        z = depth[ys, xs]
+        self.zmed = float(np.median(z))
+        f = K[0, 0]
+        self.g = g = max(1, int(np.ceil(f * voxel_m / self.zmed)))
+        # room for the body where the start is off by up to PAD_M (beyond the crop = unknown)
+        pad = int(np.ceil(PAD_M * f / max(self.zmed - radius_m, 1.0))) + 2 * g
+        H, W = mask.shape
+        x0, y0 = int(xs.min()) - pad, int(ys.min()) - pad
+        wc = (int(xs.max()) + pad - x0) // g + 1
+        hc = (int(ys.max()) + pad - y0) // g + 1
+        # the crop, padded outside the image with 'unknown' (-1: neither target nor free space)
+        D = np.full((hc * g, wc * g), -1.0, np.float32)
+        M = np.zeros((hc * g, wc * g), bool)
+        sx0, sy0 = max(x0, 0), max(y0, 0)
+        sx1, sy1 = min(x0 + wc * g, W), min(y0 + hc * g, H)
+        src = depth[sy0:sy1, sx0:sx1]
+        D[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = np.where(src > 0, src, 1e4)  # sky: infinitely far
+        M[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = mask[sy0:sy1, sx0:sx1]
+        Mr = M.reshape(hc, g, wc, g)
+        cnt = Mr.sum((1, 3))
+        self.M = cnt * 2 >= g * g  # target cells
+        Dm = np.where(M, D, 0).reshape(hc, g, wc, g).sum((1, 3))
+        self.Dm = np.where(cnt > 0, Dm / np.maximum(cnt, 1), 0.0)  # mean target depth per cell
+        # background: the nearest depth the cell's non-target pixels see (unknown cells stay -1)
+        Db = np.where(M | (D < 0), np.inf, D).reshape(hc, g, wc, g).min((1, 3))
+        self.Db = np.where(np.isfinite(Db), Db, -1.0)
+        self.x0, self.y0, self.hc, self.wc = x0, y0, hc, wc
+        self.K, self.T = K, T_w_c
+        self.nM = int(self.M.sum())
+        if self.nM < 3:
+            self.ok = False
+            return
+        self.nearM = _nearest(self.M)
+        cy, cx = np.mgrid[0:hc, 0:wc]
+        self.cy, self.cx = cy, cx
+
+    def render(self, P_w: np.ndarray) -> np.ndarray:
+        """Front depth of the points per cell (inf where none), holes of one cell closed."""
+        u, v, z = _project(P_w, self.K, self.T)
+        ok = np.isfinite(u) & (z > 0.1)
+        ci = np.floor((u[ok] - self.x0 + 0.5) / self.g).astype(np.int64)
+        ri = np.floor((v[ok] - self.y0 + 0.5) / self.g).astype(np.int64)
+        inside = (ci >= 0) & (ci < self.wc) & (ri >= 0) & (ri < self.hc)
+        Z = np.full(self.hc * self.wc, np.inf, np.float64)
+        np.minimum.at(Z, ri[inside] * self.wc + ci[inside], z[ok][inside])
+        Z = Z.reshape(self.hc, self.wc)
+        filled = cv2.erode(np.where(np.isfinite(Z), Z, 1e6).astype(np.float32), np.ones((3, 3), np.uint8))
+        C = np.isfinite(Z)
+        closed = cv2.morphologyEx(C.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)).astype(bool)
+        return np.where(C, Z, np.where(closed, filled, np.inf))
+
+
+def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters: int) -> BodyFit:
+    K, R_wc = scene.K, scene.T[:3, :3]
+    Rz = rot_z(yaw)
+    Q = tpl.points @ Rz.T
+    S = tpl.swept @ Rz.T if tpl.swept is not None and len(tpl.swept) else None
+    c = np.asarray(c0, float).copy()
+    m_per_cell = scene.g * scene.zmed / K[0, 0]
+    cost, done = np.inf, 0
+    for done in range(1, iters + 1):  # noqa: B007 - the count is reported
+        Z = scene.render(Q + c)
+        C = np.isfinite(Z)
+        M = scene.M
+        # the mask must lie in the envelope (a gun may point anywhere it swept); free space must not
+        # hold the occupied body
+        E = C if S is None else C | np.isfinite(scene.render(S + c))
+        uncovered = M & ~E
+        free = C & ~M & (scene.Db >= 0) & (scene.Db > Z + CARVE_MARGIN_M)
+        both = M & C
+        # silhouette: pull toward uncovered target cells, push out of free space (camera x right, y down)
+        rx, ry = [], []
+        if uncovered.any() and E.any():
+            ny, nx = _nearest(E)
+            rx.append((scene.cx - nx)[uncovered])
+            ry.append((scene.cy - ny)[uncovered])
+        if free.any():
+            ny, nx = scene.nearM
+            rx.append(-(scene.cx - nx)[free])
+            ry.append(-(scene.cy - ny)[free])
+        dxy = np.zeros(2)
+        nsil = 0
+        if rx:
+            r = np.column_stack([np.concatenate(rx), np.concatenate(ry)]).astype(float) * m_per_cell
+            nsil = len(r)
+            rn = np.linalg.norm(r, axis=1)
+            # Huber, and no say for cells far from the body: an unmodelled part (a raised rack) or a
+            # mask that took in something else would drag it
+            w = _huber_w(rn, max(2 * m_per_cell, 0.2)) * (rn < OUTLIER_M)
+            dxy = (w[:, None] * r).sum(0) / max(w.sum(), 1e-9)
+        dz, rd = 0.0, np.zeros(0)
+        if both.any():
+            rd = (scene.Dm - Z)[both]
+            w = _huber_w(rd - np.median(rd), 0.5)
+            dz = float((w * rd).sum() / w.sum())
+        cost = nsil / scene.nM + (float(np.sqrt(np.mean(rd**2))) if len(rd) else 1.0) / max(tpl.radius_m, 1.0)
+        # one Gauss-Newton step on the groups' means: the silhouette moves the body across the view
+        # (camera x, y), the depth along it (camera z)
+        step = R_wc @ np.array([dxy[0], dxy[1], dz])
+        n = np.linalg.norm(step)
+        if n > 1.0:
+            step *= 1.0 / n
+        c = c + step
+        if n < 0.01:
+            break
+    return BodyFit(c, float(yaw), float(cost), done)
+
+
+def fit_body(
+    tpl: BodyTemplate,
+    mask: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    T_w_c: np.ndarray,
+    c0: np.ndarray,
+    yaws: list[float] | tuple[float, ...],
+    iters: int = 10,
+) -> BodyFit | None:
+    """The centre of the class's body that best explains the mask and its depth, starting at c0
+    (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells."""
+    scene = _Scene(mask, depth, K, T_w_c, tpl.radius_m, tpl.voxel_m)
+    if not scene.ok or not len(tpl.points):
+        return None
+    best = None
+    for yaw in yaws:
+        fit = _fit_at(scene, tpl, c0, yaw, iters)
+        if best is None or fit.cost < best.cost:
+            best = fit
+    return best
+
+
+# --------------------------------------------------------------------------- scoring
+def heading_yaws(n: int) -> tuple[float, ...]:
+    """n headings evenly around the circle (rad)."""
+    return tuple(2 * np.pi * i / n for i in range(n))
+
+
+def evaluate_fits(
+    seq_dirs: list[Path],
+    templates: dict[int, BodyTemplate],
+    offsets: dict,
+    depth: str = "stereo",
+    heading: str = "gt",
+    frame_step: int = 3,
+    min_pixels: int = 50,
+    yaw_hypotheses: int = 8,
+) -> dict:
+    """Per-frame centre error (m) on ground-truth masks of the centroid model (shapes.py) and of the
+    body fit started from it, without filtering. depth: stereo (SGM + mask planes, as SLAM) | gt;
+    heading: gt (true yaw) | none (``yaw_hypotheses`` headings tried)."""
+    from perception.slam.objects import centroid
+    from perception.slam.shapes import corrected_centre
+    from perception.stereo.refine import refine_mask_depth
+    from perception.stereo.sgm import SGMStereo
+    from sim import format as fmt
+
+    if depth not in ("stereo", "gt") or heading not in ("gt", "none"):
+        raise ValueError(f"depth must be stereo|gt and heading gt|none, got {depth!r}, {heading!r}")
+    per: dict[int, list[tuple[float, float]]] = {}
+    for sd in seq_dirs:
+        seq = fmt.Sequence(sd)
+        obj, T, cls = seq.objects(), seq.T_world_cam0, seq.meta.class_of
+        sgm = SGMStereo(seq.meta.K[0, 0], seq.meta.baseline_m)
+        for f in range(0, seq.n, frame_step):
+            rows = np.flatnonzero((obj["frame"] == f) & (obj["pixels"] >= min_pixels))
+            if not len(rows):
+                continue
+            inst = seq.instance(f)
+            masks = {int(obj["instance_id"][k]): inst == int(obj["instance_id"][k]) for k in rows}
+            if depth == "gt":
+                d = seq.depth_m(f)
+            else:
+                left, right = seq.rgb(f, 0), seq.rgb(f, 1)
+                d = refine_mask_depth(sgm(left, right), left, right, masks, seq.meta.K[0, 0] * seq.meta.baseline_m)[0]
+            cam = T[f][:3, 3]
+            for k in rows:
+                iid = int(obj["instance_id"][k])
+                c_id = cls[iid]
+                P = np.array([obj["x"][k], obj["y"][k], obj["z"][k]])
+                q = np.array([obj["qw"][k], obj["qx"][k], obj["qy"][k], obj["qz"][k]])
+                yaw = float(np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2)))
+                c = centroid(masks[iid], d, seq.meta.K, T[f], c_id)
+                if c is None:
+                    continue
+                vel = np.array([np.cos(yaw), np.sin(yaw), 0.0]) * 5.0 if heading == "gt" else None
+                c = corrected_centre(c, c_id, offsets, vel, cam)
+                e0 = float(np.linalg.norm(c - P))
+                e1 = e0
+                tpl = templates.get(c_id)
+                if tpl is not None:
+                    yaws = (yaw,) if heading == "gt" else heading_yaws(yaw_hypotheses)
+                    fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, yaws)
+                    if fit is not None:
+                        e1 = float(np.linalg.norm(fit.centre - P))
+                per.setdefault(c_id, []).append((e0, e1))
+
+    def rms(v):
+        return float(np.sqrt(np.mean(np.square(v)))) if len(v) else None
+
+    allv = np.array([x for v in per.values() for x in v]).reshape(-1, 2)
+    return {
+        "views": len(allv),
+        "centroid_rmse_m": rms(allv[:, 0]),
+        "body_rmse_m": rms(allv[:, 1]),
+        "centroid_median_m": float(np.median(allv[:, 0])) if len(allv) else None,
+        "body_median_m": float(np.median(allv[:, 1])) if len(allv) else None,
+        "per_class": {c: (rms(np.array(v)[:, 0]), rms(np.array(v)[:, 1]), len(v)) for c, v in sorted(per.items())},
+    }
+
+
+# --------------------------------------------------------------------------- CLI
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m perception.slam.bodies", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", help="dataset of `bfm dataset` to learn from (its train split is used)")
+    p.add_argument("--out", default=str(DEFAULT_TEMPLATES))
+    p.add_argument("--sequences", type=int, default=0, help="use only the first N training sequences (0 = all)")
+    p.add_argument("--frame-step", type=int, default=2)
+    p.add_argument("--voxel", type=float, default=VOXEL_M, help="voxel size, m")
+    p.add_argument("--evaluate", nargs="+", metavar="SEQ", help="instead: score per-frame centres on these sequences")
+    p.add_argument("--templates", default=str(DEFAULT_TEMPLATES), help="with --evaluate: the templates to score")
+    p.add_argument("--depth", choices=("stereo", "gt"), default="stereo", help="with --evaluate")
+    p.add_argument("--heading", choices=("gt", "none"), default="gt", help="with --evaluate")
+    a = p.parse_args(argv)
+    if a.evaluate:
+        from perception.slam.shapes import load_offsets
+        from sim import format as fmt
+
+        if not Path(a.templates).exists():
+            p.error(f"--templates {a.templates}: no such file (learn one with --data DIR --out PATH)")
+        tpls = load_templates(a.templates)
+        r = evaluate_fits([Path(x) for x in a.evaluate], tpls, load_offsets(), a.depth, a.heading)
+        print(
+            f"{r['views']} views ({a.depth} depth, heading {a.heading}): centre RMSE centroid model "
+            f"{r['centroid_rmse_m']:.2f} m -> body fit {r['body_rmse_m']:.2f} m (median {r['centroid_median_m']:.2f} "
+            f"-> {r['body_median_m']:.2f} m)"
+        )
+        for c, (e0, e1, n) in r["per_class"].items():
+            print(f"  {fmt.CLASSES.get(c, c):18s} {n:4d} views: {e0:.2f} -> {e1:.2f} m")
+        return 0
+    if not a.data:
+        p.error("give --data DIR to learn templates")
+    seqs = sorted(d for d in (Path(a.data) / "train").iterdir() if (d / "meta.json").exists())
+    if not seqs:
+        print(f"{a.data}/train holds no sequences: build one with `bfm dataset`", file=sys.stderr)
+        return 2
+    if a.sequences:
+        seqs = seqs[: a.sequences]
+    tpls, stats = learn_templates(lambda: _views(seqs, a.frame_step, 300, True), a.voxel)
+    extra = {
+        "what": "occupied voxels (integer coordinates i: centre (i + 0.5) * voxel_m) of each class's body in the "
+        "target frame (x forward, y left, z up, origin at the target's centre), learned by space carving",
+        "command": "python -m perception.slam.bodies " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "data": str(a.data),
+        "sequences": [s.name for s in seqs],
+        "stats": {str(c): s for c, s in stats.items()},
+    }
+    save_templates(a.out, tpls, extra)
+    for c, s in stats.items():
+        print(f"class {c}: {s['voxels']} voxels occupied, {s['swept']} swept by moving parts, from {s['views']} views")
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

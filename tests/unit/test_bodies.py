@@ -1,0 +1,180 @@
+"""Whole-body target models (perception/slam/bodies.py) on synthetic views of a known box.
+
+The views are ray-cast here: a camera looking down the world x axis at a box of known size, yaw
+and centre, against a far background wall, optionally cut by a nearer occluder or by the image
+border. The body fit must find the box's centre; the centroid of the visible points must not.
+"""
+
+import numpy as np
+import pytest
+
+from perception.slam.bodies import (
+    BodyTemplate,
+    fit_body,
+    heading_yaws,
+    learn_templates,
+    load_templates,
+    rot_z,
+    save_templates,
+)
+
+W, H, F = 200, 150, 200.0
+K = np.array([[F, 0, (W - 1) / 2], [0, F, (H - 1) / 2], [0, 0, 1]])
+HALF = np.array([3.0, 1.2, 1.0])  # a truck-sized box: 6 x 2.4 x 2 m
+VOXEL = 0.1
+
+
+def _camera(pos=(0.0, 0.0, 2.0)) -> np.ndarray:
+    """T_world_cam of a camera at pos looking along world +x (OpenCV axes: x right, y down)."""
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    T[:3, 3] = pos
+    return T
+
+
+def _boxes_depth(T_wc, boxes):
+    """Planar depth and the index of the nearest box hit per pixel (-1: the wall at x = 80 m)."""
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    rays_c = np.stack([(u - K[0, 2]) / F, (v - K[1, 2]) / F, np.ones_like(u)], -1)  # z = 1: t is planar depth
+    rays_w = rays_c @ T_wc[:3, :3].T
+    o = T_wc[:3, 3]
+    depth = np.full((H, W), np.inf)
+    which = np.full((H, W), -1)
+    for i, (centre, yaw, half) in enumerate(boxes):
+        Rt = rot_z(yaw)
+        d = rays_w @ Rt
+        ot = Rt.T @ (o - np.asarray(centre, float))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (-half - ot) / d, (half - ot) / d
+        tmin = np.nanmax(np.minimum(t1, t2), -1)
+        tmax = np.nanmin(np.maximum(t1, t2), -1)
+        hit = (tmax >= tmin) & (tmin > 0) & (tmin < depth)
+        depth[hit], which[hit] = tmin[hit], i
+    wall = (80.0 - o[0]) / rays_w[..., 0]
+    depth = np.where(which >= 0, depth, wall)
+    return depth, which
+
+
+def _template(half=HALF) -> BodyTemplate:
+    """The box's surface voxels."""
+    n = np.round(2 * half / VOXEL).astype(int)
+    idx = np.stack(np.meshgrid(*[np.arange(k) for k in n], indexing="ij"), -1).reshape(-1, 3)
+    surface = (idx == 0).any(1) | (idx == n - 1).any(1)
+    return BodyTemplate(1, VOXEL, (idx[surface] + 0.5) * VOXEL - half)
+
+
+def _view(centre, yaw, occluder=None):
+    T = _camera()
+    boxes = [(centre, yaw, HALF)] + ([occluder] if occluder is not None else [])
+    depth, which = _boxes_depth(T, boxes)
+    return which == 0, depth, T
+
+
+def _visible_centre(mask, depth, T):
+    ys, xs = np.nonzero(mask)
+    z = depth[ys, xs]
+    P = np.column_stack([(xs - K[0, 2]) / F * z, (ys - K[1, 2]) / F * z, z]) @ T[:3, :3].T + T[:3, 3]
+    return 0.5 * (P.min(0) + P.max(0))
+
+
+CENTRE = np.array([25.0, 1.5, 1.0])
+PIXEL_M = CENTRE[0] / F  # one pixel at the target's range: the fit works on a grid of voxel-sized cells
+START = CENTRE + np.array([0.8, -0.6, 0.3])  # a centroid-like start, a metre off
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.6, 1.9])
+def test_fit_recovers_the_centre_with_a_known_heading(yaw):
+    mask, depth, T = _view(CENTRE, yaw)
+    fit = fit_body(_template(), mask, depth, K, T, START, (yaw,), iters=20)
+    assert fit is not None
+    assert np.linalg.norm(fit.centre - CENTRE) < 1.2 * PIXEL_M, fit.centre - CENTRE
+
+
+def test_fit_finds_the_heading_among_hypotheses():
+    yaw = 0.6
+    mask, depth, T = _view(CENTRE, yaw)
+    fit = fit_body(_template(), mask, depth, K, T, START, heading_yaws(8), iters=20)
+    assert np.linalg.norm(fit.centre - CENTRE) < 0.15, fit.centre - CENTRE
+    # a box is symmetric under a half turn: the heading is found modulo pi
+    assert abs(np.angle(np.exp(2j * (fit.yaw - yaw)))) < 2 * np.radians(25)
+
+
+def test_an_occluded_target_is_placed_by_what_is_visible():
+    # a nearer box hides the target's rear half: the visible points' centre is metres off
+    occluder = (np.array([15.0, 0.0, 1.0]), 0.0, np.array([1.0, 0.8, 1.5]))
+    yaw = np.pi / 2  # seen side-on: the target's length runs across the image
+    mask, depth, T = _view(CENTRE, yaw, occluder)
+    full, _, _ = _view(CENTRE, yaw)
+    assert 0.3 < mask.sum() / full.sum() < 0.9  # really partly hidden
+    vis = _visible_centre(mask, depth, T)
+    fit = fit_body(_template(), mask, depth, K, T, vis, (yaw,), iters=20)
+    assert np.linalg.norm(fit.centre - CENTRE) < 0.2 < np.linalg.norm(vis - CENTRE)
+
+
+def test_a_target_cut_by_the_image_border_is_placed_by_what_is_visible():
+    yaw = np.pi / 2
+    centre = np.array([25.0, 12.0, 1.0])  # half out of the left image border
+    mask, depth, T = _view(centre, yaw)
+    ys, xs = np.nonzero(mask)
+    assert xs.min() == 0
+    vis = _visible_centre(mask, depth, T)
+    fit = fit_body(_template(), mask, depth, K, T, vis, (yaw,), iters=20)
+    assert np.linalg.norm(fit.centre - centre) < 0.2 < np.linalg.norm(vis - centre)
+
+
+def test_too_small_a_mask_gives_no_fit():
+    mask, depth, T = _view(CENTRE, 0.0)
+    tiny = np.zeros_like(mask)
+    tiny[np.nonzero(mask)[0][0], np.nonzero(mask)[1][0]] = True
+    assert fit_body(_template(), tiny, depth, K, T, START, (0.0,)) is None
+
+
+def _learning_views(n=32, seed=0):
+    """Views of a box with a 'gun' (a thin box on top) that points one of four ways in each view."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        yaw = rng.uniform(-np.pi, np.pi)
+        centre = np.array([rng.uniform(18, 30), rng.uniform(-3, 3), 1.0])
+        gun_yaw = yaw + np.pi / 2 * (i % 4)
+        gun_half = np.array([1.5, 0.1, 0.1])
+        gun_centre = centre + rot_z(gun_yaw) @ np.array([1.5, 0.0, 0.0]) + np.array([0, 0, HALF[2] + 0.1])
+        T = _camera(pos=(0.0, 0.0, 2.0 + 2.0 * (i % 3)))
+        depth, which = _boxes_depth(T, [(centre, yaw, HALF), (gun_centre, gun_yaw, gun_half)])
+        Tt = np.eye(4)
+        Tt[:3, :3], Tt[:3, 3] = rot_z(yaw), centre
+        out.append((1, which >= 0, depth, K, T, Tt))
+    return out
+
+
+def test_learning_keeps_the_hull_and_sweeps_the_gun():
+    views = _learning_views()
+    tpls, stats = learn_templates(lambda: iter(views), VOXEL)
+    t = tpls[1]
+    assert stats[1]["views"] == len(views)
+    # the hull: occupied voxels lie on the box's surface (within a voxel), none float above it
+    inside = np.all(np.abs(t.points) <= HALF + VOXEL, axis=1)
+    assert inside.mean() > 0.98
+    # the gun sweeps a ring above the hull: those voxels are only sometimes occupied
+    above = t.swept[:, 2] > HALF[2] + 0.05
+    assert above.sum() > 20
+    assert (t.points[:, 2] > HALF[2] + 0.15).sum() < 0.02 * len(t.points)
+    # the left-right mirror: every voxel's mirror image is in the template too
+    keys = {tuple(k) for k in np.round(t.points / VOXEL - 0.5).astype(int)}
+    assert all((k[0], -k[1] - 1, k[2]) in keys for k in keys)
+
+
+def test_learned_template_fits_a_new_view(tmp_path):
+    tpls, _ = learn_templates(lambda: iter(_learning_views()), VOXEL)
+    save_templates(tmp_path / "t.json", tpls, {"what": "test"})
+    back = load_templates(tmp_path / "t.json")
+    np.testing.assert_allclose(back[1].points, tpls[1].points, atol=1e-9)
+    np.testing.assert_allclose(back[1].swept, tpls[1].swept, atol=1e-9)
+    mask, depth, T = _view(CENTRE, 0.6)
+    fit = fit_body(back[1], mask, depth, K, T, START, (0.6,), iters=20)
+    assert np.linalg.norm(fit.centre - CENTRE) < 0.2
+
+
+def test_missing_template_file_gives_no_templates(tmp_path):
+    assert load_templates(tmp_path / "absent.json") == {}
+    assert load_templates(None) == {}
