@@ -43,9 +43,15 @@ DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "assets" / "models" / 
 VOXEL_M = 0.1
 MIN_HITS = 3  # views a voxel must be seen in
 MIN_OCCUPANCY = 0.7  # share of the views that see it where it is occupied
-MIN_SWEPT = 0.1  # below MIN_OCCUPANCY but above this: swept by a moving part (a gun, a rack)
+MIN_SWEPT = 0.03  # below MIN_OCCUPANCY but above this: swept by a moving part (a gun, a rack)
 CARVE_MARGIN_M = 0.3  # a ray passing this far beyond a voxel sees it empty
 OUTLIER_M = 1.5  # silhouette mismatches farther from the body than this are not its own
+SCREEN_ITERATIONS = 6  # per heading hypothesis (with 3 the parked launcher of default came out 180 deg off)
+# the fit's cells are this many template voxels wide (the template thinned to match): per-frame
+# centre RMSE on GT depth (--evaluate, default / convoy / urban) 1 -> 0.25 / 0.11 / 0.31 m,
+# 1.5 -> 0.25 / 0.13 / 0.27 m, 2 -> 0.31 / 0.18 / 0.38 m; fit time on default's 60 frames 2.55 /
+# 1.61 / 1.15 s
+CELL_VOXELS = 1.5
 PAD_M = 2.5  # the fit's grid leaves room for a start this far off (beyond it: unknown)
 
 
@@ -60,6 +66,22 @@ class BodyTemplate:
     def envelope(self) -> np.ndarray:
         """Every voxel the body may occupy."""
         return self.points if self.swept is None or not len(self.swept) else np.vstack([self.points, self.swept])
+
+    def coarse(self, factor: float) -> BodyTemplate:
+        """The template on voxels ``factor`` times as large (one point per occupied coarse voxel)."""
+        if factor <= 1:
+            return self
+        cache = self.__dict__.setdefault("_coarse", {})
+        if factor not in cache:
+            s = self.voxel_m * factor
+
+            def thin(P):
+                if P is None or not len(P):
+                    return P
+                return (np.unique(np.floor(P / s), axis=0) + 0.5) * s
+
+            cache[factor] = BodyTemplate(self.class_id, s, thin(self.points), thin(self.swept))
+        return cache[factor]
 
     @cached_property
     def radius_m(self) -> float:
@@ -202,6 +224,50 @@ class BodyFit:
     iterations: int
 
 
+class HeadingSearch:
+    """The heading of a target that does not move, found over frames: each frame's fit screens
+    ``per_frame`` of the candidate headings in turn (``fit_body(..., search=self)``) and adds
+    their costs here, then goes on from the heading of the lowest mean cost so far. Candidates:
+    ``n`` headings around the circle; once each was screened ``rounds`` times, five around the
+    best at a quarter of the spacing; once those were screened as often, the best is kept
+    (``done``, ``best``)."""
+
+    def __init__(self, n: int = 12, per_frame: int = 4, rounds: int = 2):
+        self.spacing = 2 * np.pi / n
+        self.per_frame, self.rounds = per_frame, rounds
+        self.fine = False
+        self._start(np.array(heading_yaws(n)))
+
+    def _start(self, yaws: np.ndarray) -> None:
+        self.yaws = yaws
+        self.sum = np.zeros(len(yaws))
+        self.count = np.zeros(len(yaws), int)
+        self._next = 0
+
+    def take(self) -> np.ndarray:
+        """Indices (into ``yaws``) of the headings to screen this frame."""
+        n = len(self.yaws)
+        idx = (self._next + np.arange(min(self.per_frame, n))) % n
+        self._next = int(idx[-1] + 1) % n
+        return idx
+
+    def add(self, idx: np.ndarray, costs: np.ndarray) -> None:
+        np.add.at(self.sum, idx, costs)
+        np.add.at(self.count, idx, 1)
+        if not self.fine and (self.count >= self.rounds).all():
+            self.fine = True
+            self._start(self.best + self.spacing / 4 * np.arange(-2, 3))
+
+    @property
+    def done(self) -> bool:
+        return self.fine and bool((self.count >= self.rounds).all())
+
+    @property
+    def best(self) -> float:
+        mean = np.where(self.count > 0, self.sum / np.maximum(self.count, 1), np.inf)
+        return float(self.yaws[int(np.argmin(mean))]) if np.isfinite(mean).any() else float(self.yaws[0])
+
+
 def _huber_w(r: np.ndarray, k: float) -> np.ndarray:
     a = np.abs(r)
     return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
@@ -280,7 +346,7 @@ class _Scene:
         return np.where(C, Z, np.where(closed, filled, np.inf))
 
 
-def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters: int) -> BodyFit:
+def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters: int, tol_m: float = 0.02) -> BodyFit:
     K, R_wc = scene.K, scene.T[:3, :3]
     Rz = rot_z(yaw)
     Q = tpl.points @ Rz.T
@@ -288,13 +354,17 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
     c = np.asarray(c0, float).copy()
     m_per_cell = scene.g * scene.zmed / K[0, 0]
     cost, done = np.inf, 0
+    swept, c_swept = None, None
+    last, damp = None, 1.0
     for done in range(1, iters + 1):  # noqa: B007 - the count is reported
         Z = scene.render(Q + c)
         C = np.isfinite(Z)
         M = scene.M
         # the mask must lie in the envelope (a gun may point anywhere it swept); free space must not
         # hold the occupied body
-        E = C if S is None else C | np.isfinite(scene.render(S + c))
+        if S is not None and (swept is None or np.linalg.norm(c - c_swept) > m_per_cell):
+            swept, c_swept = np.isfinite(scene.render(S + c)), c.copy()  # re-drawn once it moved a cell
+        E = C if S is None else C | swept
         uncovered = M & ~E
         free = C & ~M & (scene.Db >= 0) & (scene.Db > Z + CARVE_MARGIN_M)
         both = M & C
@@ -327,11 +397,18 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
         # one Gauss-Newton step on the groups' means: the silhouette moves the body across the view
         # (camera x, y), the depth along it (camera z)
         step = R_wc @ np.array([dxy[0], dxy[1], dz])
+        if np.linalg.norm(step) < tol_m:
+            break
+        if last is not None:  # the cell grid makes it hop back and forth about the minimum: damp that
+            back = step @ last < 0
+            damp = damp * 0.5 if back else min(damp * 1.5, 1.0)
+            step = step * damp
         n = np.linalg.norm(step)
         if n > 1.0:
             step *= 1.0 / n
         c = c + step
-        if n < 0.01:
+        last = step
+        if damp < 0.1:  # hopping within a cell: this is the minimum
             break
     return BodyFit(c, float(yaw), float(cost), done)
 
@@ -344,19 +421,30 @@ def fit_body(
     T_w_c: np.ndarray,
     c0: np.ndarray,
     yaws: list[float] | tuple[float, ...],
-    iters: int = 10,
+    iters: int = 12,
+    search: HeadingSearch | None = None,
 ) -> BodyFit | None:
     """The centre of the class's body that best explains the mask and its depth, starting at c0
-    (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells."""
-    scene = _Scene(mask, depth, K, T_w_c, tpl.radius_m, tpl.voxel_m)
+    (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells.
+    With ``search`` (a target whose heading is unknown) some of its headings are screened instead
+    and their costs added to it; the fit goes on from the heading of the lowest mean cost so far."""
+    scene = _Scene(mask, depth, K, T_w_c, tpl.radius_m, tpl.voxel_m * CELL_VOXELS)
+    tpl = tpl.coarse(CELL_VOXELS)
     if not scene.ok or not len(tpl.points):
         return None
-    best = None
-    for yaw in yaws:
-        fit = _fit_at(scene, tpl, c0, yaw, iters)
-        if best is None or fit.cost < best.cost:
-            best = fit
-    return best
+    if search is not None:
+        idx = search.take()
+        screened = [_fit_at(scene, tpl, c0, search.yaws[i], SCREEN_ITERATIONS) for i in idx]
+        search.add(idx, np.array([f.cost for f in screened]))
+        return _fit_at(scene, tpl, c0, search.best, iters)
+    if len(yaws) == 1:
+        return _fit_at(scene, tpl, c0, yaws[0], iters)
+    # a few iterations per heading pick one; that fit then runs to the end
+    screened = [_fit_at(scene, tpl, c0, yaw, SCREEN_ITERATIONS) for yaw in yaws]
+    best = screened[int(np.argmin([f.cost for f in screened]))]
+    fit = _fit_at(scene, tpl, best.centre, best.yaw, max(iters - SCREEN_ITERATIONS, 1))
+    fit.iterations += best.iterations
+    return fit
 
 
 # --------------------------------------------------------------------------- scoring
@@ -373,7 +461,7 @@ def evaluate_fits(
     heading: str = "gt",
     frame_step: int = 3,
     min_pixels: int = 50,
-    yaw_hypotheses: int = 8,
+    yaw_hypotheses: int = 12,
 ) -> dict:
     """Per-frame centre error (m) on ground-truth masks of the centroid model (shapes.py) and of the
     body fit started from it, without filtering. depth: stereo (SGM + mask planes, as SLAM) | gt;
@@ -388,6 +476,7 @@ def evaluate_fits(
         raise ValueError(f"depth must be stereo|gt and heading gt|none, got {depth!r}, {heading!r}")
     per: dict[int, list[tuple[float, float]]] = {}
     for sd in seq_dirs:
+        searches: dict[int, HeadingSearch] = {}
         seq = fmt.Sequence(sd)
         obj, T, cls = seq.objects(), seq.T_world_cam0, seq.meta.class_of
         sgm = SGMStereo(seq.meta.K[0, 0], seq.meta.baseline_m)
@@ -418,8 +507,14 @@ def evaluate_fits(
                 e1 = e0
                 tpl = templates.get(c_id)
                 if tpl is not None:
-                    yaws = (yaw,) if heading == "gt" else heading_yaws(yaw_hypotheses)
-                    fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, yaws)
+                    if heading == "gt":
+                        fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (yaw,))
+                    else:  # as SLAM does for a parked target: screened over frames, then kept
+                        hs = searches.setdefault(iid, HeadingSearch(yaw_hypotheses))
+                        if hs.done:
+                            fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (hs.best,))
+                        else:
+                            fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (), search=hs)
                     if fit is not None:
                         e1 = float(np.linalg.norm(fit.centre - P))
                 per.setdefault(c_id, []).append((e0, e1))

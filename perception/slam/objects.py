@@ -39,9 +39,8 @@ class Track:
     last_frame: int = -1
     filter: CVFilter | None = None
     hits: int = 0  # position measurements the filter took
-    yaw: float | None = None  # heading (rad, world) of the last body fit that searched for it
-    yaw_fits: int = 0  # consecutive searching body fits that agreed on that heading
-    body_offset: np.ndarray | None = None  # last body fit minus its centroid estimate (m)
+    yaw: float | None = None  # heading (rad, world) the body fit uses
+    heading: object | None = None  # bodies.HeadingSearch while the heading is being searched
 
     @property
     def class_id(self) -> int:

@@ -36,7 +36,7 @@ import numpy as np
 from perception.priors import FilePriors, FramePriors, GTPriors, PriorsSource
 from perception.slam import frontend as fe
 from perception.slam.backend import WindowFrame, WindowSmoother
-from perception.slam.bodies import DEFAULT_TEMPLATES, fit_body, heading_yaws, load_templates
+from perception.slam.bodies import DEFAULT_TEMPLATES, HeadingSearch, fit_body, load_templates
 from perception.slam.imu import (
     ImuStream,
     combined_params,
@@ -126,7 +126,7 @@ class SlamConfig:
     # (perception/slam/bodies.py: learned occupancy templates, render-and-compare), started from
     # the offset-corrected centroid; "" = the centroid alone
     body_templates: str = str(DEFAULT_TEMPLATES)
-    body_yaws: int = 8  # headings tried while a target's heading is unknown
+    body_yaws: int = 12  # headings screened while a target's heading is unknown
     imu_prior_sigma_m: float = 0.05
     imu_prior_sigma_deg: float = 0.3
     map_every: int = 5
@@ -144,11 +144,13 @@ class SlamConfig:
             raise ValueError(f"backend must be window or none, got {self.backend!r}")
         if self.imu not in ("loose", "tight", "off"):
             raise ValueError(f"imu must be loose, tight or off, got {self.imu!r}")
-        for name in ("target_lag", "reid_frames", "min_hits", "body_yaws", "target_gate"):
+        for name in ("target_lag", "reid_frames", "min_hits", "target_gate"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
         if self.mode == "static":
             return SlamConfig(**{**asdict(self), "imu": "off", "use_flow": False, "use_masks": False})
+        if self.body_yaws < 1:
+            raise ValueError(f"body_yaws must be >= 1, got {self.body_yaws}")
         if self.imu == "tight" and self.backend != "window":
             return SlamConfig(**{**asdict(self), "backend": "window"})  # the IMU factors live in the window
         return self
@@ -223,6 +225,8 @@ class DynamicSLAM:
         self.templates = load_templates(self.cfg.body_templates) if self.cfg.body_templates else {}
         self.body_fits = 0  # target measurements placed by the body fit
         self.gated = 0  # position measurements refused by the innovation gate
+        self._t_s = 0.0  # this frame's time since the first (s)
+        self._body_ms = 0.0
         self._prev: dict | None = None
         self._seconds = 0.0
 
@@ -332,6 +336,9 @@ class DynamicSLAM:
             if self.window is not None and cfg.object_motion:
                 self._window_objects(k, prev, feats)
         self._toc("objects", t)
+        if labels is not None and pri is not None:
+            self.timing["body fit"].append(self._body_ms)  # part of "objects"
+            self._body_ms = 0.0
         self._prev = {
             "feats": feats,
             "depth": depth,
@@ -570,7 +577,7 @@ class DynamicSLAM:
         masks = self._masks  # this frame's instance masks (step)
         cls = {int(d["id"]): int(d["class_id"]) for d in pri.detections}
         assoc = self.tracker.associate(k, masks, prev["flow"] if prev is not None else None)
-        t_s = (self.t_ns[k] - self.t_ns[0]) * 1e-9
+        t_s = self._t_s = (self.t_ns[k] - self.t_ns[0]) * 1e-9
         if cfg.reid_frames > 0:
             self._reidentify(k, t_s, assoc, masks, cls, depth)
         self.assoc = {k: assoc, k - 1: self.assoc.get(k - 1, {})}
@@ -588,7 +595,9 @@ class DynamicSLAM:
             dsig = 0.08 if tag in self._refined else 0.25
             sigma = position_sigma_m(dist, self.K[0, 0], self.meta.baseline_m, disparity_sigma_px=dsig)
             cov = None
+            tb = self._tic()
             fit = self._body(track, masks[tag], depth, c, vel)
+            self._body_ms += 1000 * (time.perf_counter() - tb)
             if fit is not None:
                 c = fit
                 cov = body_covariance(c - self.X[-1][:3, 3], self.K[0, 0], self.meta.baseline_m, dsig)
@@ -619,28 +628,31 @@ class DynamicSLAM:
     def _body(self, track, mask: np.ndarray, depth: np.ndarray, c: np.ndarray, vel: np.ndarray | None):
         """The centre of the track's class body fitted to its mask (bodies.py), or None (no
         template, too small a mask, or a fit that wandered off). The heading: a moving target's
-        velocity (vehicles and aircraft alike head where they go); otherwise the heading the
-        track's earlier fits found, searched over ``body_yaws`` headings until three fits in a row
-        agreed on it (a target that stops keeps the heading it drove with)."""
+        velocity (vehicles and aircraft alike head where they go; a target that stops keeps it);
+        for one never seen moving, ``body_yaws`` headings screened over its first frames
+        (bodies.HeadingSearch), then the best of them."""
         tpl = self.templates.get(track.class_id)
         if tpl is None:
             return None
+        search = None
         if vel is not None and np.hypot(vel[0], vel[1]) >= 1.0:
-            yaws = (float(np.arctan2(vel[1], vel[0])),)
-            track.yaw, track.yaw_fits = yaws[0], 3
-        elif track.yaw is not None and track.yaw_fits >= 3:
-            yaws = (track.yaw,)
-        else:
-            yaws = heading_yaws(self.cfg.body_yaws) + ((track.yaw,) if track.yaw is not None else ())
-        start = c + track.body_offset if track.body_offset is not None else c
-        fit = fit_body(tpl, mask, depth, self.K, self.X[-1], start, yaws)
+            track.yaw = float(np.arctan2(vel[1], vel[0]))
+        elif track.yaw is None:
+            if track.heading is None:
+                track.heading = HeadingSearch(self.cfg.body_yaws)
+            if track.heading.done:
+                track.yaw = track.heading.best
+            else:
+                search = track.heading
+        # start where the track's filter expects the target (smoother than this frame's centroid)
+        start = c
+        if track.filter is not None and track.hits >= self.cfg.min_hits:
+            start = track.filter.predict(self._t_s)[1][:3]
+        fit = fit_body(
+            tpl, mask, depth, self.K, self.X[-1], start, (track.yaw,) if search is None else (), search=search
+        )
         if fit is None or np.linalg.norm(fit.centre - c) > BODY_MAX_SHIFT_M:
             return None
-        if len(yaws) > 1:
-            same = track.yaw is not None and abs(np.angle(np.exp(1j * (fit.yaw - track.yaw)))) < 0.3
-            track.yaw_fits = track.yaw_fits + 1 if same else 1
-            track.yaw = fit.yaw
-        track.body_offset = fit.centre - c  # the next frame starts from it: a few iterations
         self.body_fits += 1
         return fit.centre
 
