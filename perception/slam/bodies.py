@@ -8,18 +8,24 @@ only its cab. This module places the class's whole body instead:
 
 - **Learning** (``learn_templates``): the surface points of every training view of a class (ground
   truth masks, depth and target poses of the training split) are binned into voxels of the target
-  frame (x forward, y left, z up; the origin is the target's centre). A voxel is kept when it is
-  hit in several views and, counting the views whose rays pass through it to something farther
-  (space carving), it is occupied in at least half of the views that see it. Moving parts seen in
-  many poses (a turret's gun) are carved away; the hull stays.
+  frame (x forward, y left, z up; the origin is the target's centre); a voxel and its mirror image
+  across the x-z plane pool their views. Counting also the views whose rays pass through a voxel
+  to something farther (space carving), a voxel occupied in at least 70 % of the views that see it
+  is the body; one occupied in 3-70 % was swept by a moving part (a turret's gun, a launcher's
+  rack) and joins only the envelope the mask may fill.
 - **Fitting** (``fit_body``): for a candidate centre and heading the template is rendered into a
-  coarse grid over the mask (about one voxel per cell; z-buffer). Three residuals, all in metres:
-  mask cells the body does not cover pull it (silhouette coverage); body cells where the camera
-  sees past it (free space: farther background or sky) push it back; mask cells the body covers
-  compare the measured depth with the body's front surface. Cells the camera cannot judge (behind
-  an occluder, outside the image) constrain nothing, so a target cut by the image border or a ruin
-  is placed by what is visible. Gauss-Newton with Huber weights; a few iterations from the
-  centroid estimate. Without a known heading, several headings are tried and the best fit kept.
+  grid of cells over the mask (about 1.5 voxels a cell; z-buffer). Three residuals, in metres:
+  mask cells the envelope does not cover pull the body (silhouette coverage); body cells where the
+  camera sees past it (free space: farther background or sky) push it back; mask cells the body
+  covers compare the measured depth with the body's front surface. Cells the camera cannot judge
+  (behind an occluder, outside the image) constrain nothing, so a target cut by the image border
+  or a ruin is placed by what is visible. Damped Gauss-Newton steps on the groups' robust means.
+  Without a known heading (a parked target) ``HeadingSearch`` screens headings over frames,
+  12 around the circle and then 5 around the best, and keeps the best.
+
+Per-frame centre error on GT masks against the centroid model (``--evaluate``, true headings,
+every 3rd frame): with GT depth default 1.41 -> 0.25 m, convoy 0.77 -> 0.13 m, urban 1.41 ->
+0.27 m; with the stereo depth SLAM uses, what is left is mostly the depth along the viewing ray.
 
     python -m perception.slam.bodies --data runs/data/shapes-v1          # learn, writes assets/models/
     python -m perception.slam.bodies --evaluate runs/cache/convoy-*      # score per-frame centres
@@ -42,8 +48,14 @@ import numpy as np
 DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "assets" / "models" / "target_templates.json"
 VOXEL_M = 0.1
 MIN_HITS = 3  # views a voxel must be seen in
-MIN_OCCUPANCY = 0.7  # share of the views that see it where it is occupied
-MIN_SWEPT = 0.03  # below MIN_OCCUPANCY but above this: swept by a moving part (a gun, a rack)
+# share of the views that see a voxel where it is occupied, for the body (per-frame centre RMSE on
+# GT depth, default / convoy / urban / air-threat: 0.5 -> 0.38 / 0.11 / 0.44 / 0.48 m, 0.7 -> 0.38 /
+# 0.11 / 0.34 / 0.47 m, 0.85 -> 0.35 / 0.13 / 0.56 / 0.45 m)
+MIN_OCCUPANCY = 0.7
+# below MIN_OCCUPANCY but above this: swept by a moving part (a gun, a rack). With 0.1 the raised
+# rack of a parked launcher was not in the envelope and pulled the fit up: default's launcher
+# 1.62 -> 0.34 m with 0.03
+MIN_SWEPT = 0.03
 CARVE_MARGIN_M = 0.3  # a ray passing this far beyond a voxel sees it empty
 OUTLIER_M = 1.5  # silhouette mismatches farther from the body than this are not its own
 SCREEN_ITERATIONS = 6  # per heading hypothesis (with 3 the parked launcher of default came out 180 deg off)

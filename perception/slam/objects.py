@@ -9,12 +9,14 @@ interval, i.e. 1.5 m/s at 10 Hz; the paper's 0.15 with its unit made explicit). 
 noisy (sigma_z = z^2 sigma_d / (f b), about 2 m at 40 m here), so the component of the scene flow
 along the viewing ray must also exceed three times its noise; across the ray the flow is precise.
 
-Position: the centre of the target's visible 3D points (their depth from the mask's fitted
-disparity plane, perception/stereo/refine.py), pushed back along the viewing direction by half the
-class's typical depth (the visible surface is in front of the rigid-body centre) and corrected by
-the learned per-class offsets (shapes.py), filtered per track by a constant-velocity Kalman filter
-(velocity zero while the target is static); the filter's velocity is the target's velocity. The
-global map gets the states smoothed backwards over a fixed lag (LagSmoother, RTS).
+Position: a first estimate from the target's visible 3D points (their depth from the mask's
+fitted disparity plane, perception/stereo/refine.py), the centre of their box pushed back along
+the viewing direction by half the class's typical depth (the visible surface is in front of the
+rigid-body centre) and corrected by the learned per-class offsets (shapes.py); then the class's
+whole body fitted to the mask (bodies.py). Filtered per track by a constant-velocity Kalman
+filter (velocity zero while the target is static; a body fit is trusted more across the viewing
+ray than along it); the filter's velocity is the target's velocity. The global map gets the
+states smoothed backwards over a fixed lag (LagSmoother, RTS).
 """
 
 from __future__ import annotations

@@ -8,8 +8,10 @@ with, in loose IMU mode, a soft prior from the GTSAM-preintegrated IMU predictio
 visual tracking fails is reported lost and carried by the IMU (or a constant-velocity model).
 Targets: the scene-flow moving test (eq. 7), persistent tracks (mask overlap under the flow,
 then re-identification by the filters' predictions), class by vote, world position (depth from
-the object stereo of perception/stereo/refine.py) and velocity; a track is reported once confirmed
-by 5 measurements, and the map's states are smoothed over a fixed lag.
+the object stereo of perception/stereo/refine.py, the centre from the class's body fitted to the
+mask, perception/slam/bodies.py) and velocity; a track is reported once confirmed by 5
+measurements, refuses measurements its filter cannot explain, and the map's states are smoothed
+over a fixed lag.
 
 Modes: ``full`` (masks, flow, IMU, targets) and ``static`` (the static-world baseline in the
 spirit of ORB-SLAM2 stereo: descriptor matching only, no masks, no flow, no IMU, no targets).

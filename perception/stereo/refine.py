@@ -5,8 +5,9 @@ lock to integers), so a target 50 m away (disparity ~3 px at fx ~381 px, b = 0.4
 depth off by metres. A target is a compact rigid body, so its disparity over the image is close
 to a plane, d(u, v) = a + b (u - u_c) + c (v - v_c). This module fits that plane to all of the
 mask's pixels at once: a coarse search of the constant disparity around SGM's median, then
-Lucas-Kanade along the epipolar line (Gauss-Newton with Huber weights) on images smoothed by
-0.8 px against pixel locking. Thousands of pixels, silhouette edges included, instead of one
+Lucas-Kanade along the epipolar line (Gauss-Newton with Cauchy weights, so that pixels that do
+not fit, an occluder's or a shading change's, lose their say) on images smoothed by 0.8 px
+against pixel locking. Thousands of pixels, silhouette edges included, instead of one
 3x3 block. The mask is eroded by one pixel for the fit so that the background behind the edge
 does not pull it, pixels next to a nearer neighbour (an occluder's edge) are left out, and the
 fitted plane is then evaluated on the whole mask. A fit no better than SGM's start, or one that
@@ -14,9 +15,9 @@ runs away, is refused and the mask keeps SGM's depth.
 
 `python -m perception.stereo.refine SEQ...` measures it on ground-truth masks (error of the
 median disparity inside each mask against the ground-truth depth's). On the four benchmark
-scenarios (60 frames, every 3rd), median error SGM -> refined: convoy 0.149 -> 0.017 px
-(depth 2.06 -> 0.24 m), default 0.128 -> 0.029 px, urban 0.117 -> 0.046 px, air-threat
-0.174 -> 0.026 px (5.9 -> 1.0 m).
+scenarios (60 frames, every 3rd), median error SGM -> refined (RMS in brackets): convoy 0.149
+-> 0.017 px (0.038; depth 2.06 -> 0.23 m), default 0.128 -> 0.025 px (0.088), urban 0.117 ->
+0.054 px (0.134), air-threat 0.174 -> 0.030 px (0.068; depth 5.9 -> 1.2 m).
 """
 
 from __future__ import annotations

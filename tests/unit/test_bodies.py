@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from perception.slam.bodies import (
+    CELL_VOXELS,
     BodyTemplate,
+    HeadingSearch,
     fit_body,
     heading_yaws,
     learn_templates,
@@ -78,7 +80,8 @@ def _visible_centre(mask, depth, T):
 
 
 CENTRE = np.array([25.0, 1.5, 1.0])
-PIXEL_M = CENTRE[0] / F  # one pixel at the target's range: the fit works on a grid of voxel-sized cells
+# the fit works on a grid of cells about CELL_VOXELS voxels wide (whole pixels): its resolution
+CELL_M = np.ceil(F * VOXEL * CELL_VOXELS / CENTRE[0]) * CENTRE[0] / F
 START = CENTRE + np.array([0.8, -0.6, 0.3])  # a centroid-like start, a metre off
 
 
@@ -87,16 +90,34 @@ def test_fit_recovers_the_centre_with_a_known_heading(yaw):
     mask, depth, T = _view(CENTRE, yaw)
     fit = fit_body(_template(), mask, depth, K, T, START, (yaw,), iters=20)
     assert fit is not None
-    assert np.linalg.norm(fit.centre - CENTRE) < 1.2 * PIXEL_M, fit.centre - CENTRE
+    assert np.linalg.norm(fit.centre - CENTRE) < 0.8 * CELL_M, fit.centre - CENTRE
 
 
 def test_fit_finds_the_heading_among_hypotheses():
     yaw = 0.6
     mask, depth, T = _view(CENTRE, yaw)
     fit = fit_body(_template(), mask, depth, K, T, START, heading_yaws(8), iters=20)
-    assert np.linalg.norm(fit.centre - CENTRE) < 0.15, fit.centre - CENTRE
+    assert np.linalg.norm(fit.centre - CENTRE) < 0.8 * CELL_M, fit.centre - CENTRE
     # a box is symmetric under a half turn: the heading is found modulo pi
     assert abs(np.angle(np.exp(2j * (fit.yaw - yaw)))) < 2 * np.radians(25)
+
+
+def test_heading_search_over_frames_finds_a_parked_targets_heading():
+    yaw = 0.6
+    search = HeadingSearch(12, per_frame=4, rounds=2)
+    frames = 0
+    while not search.done:
+        T = _camera(pos=(0.0, -0.3 * frames, 2.0))  # the agent drives by
+        depth, which = _boxes_depth(T, [(CENTRE, yaw, HALF)])
+        fit = fit_body(_template(), which == 0, depth, K, T, START, (), search=search)
+        assert fit is not None
+        frames += 1
+        assert frames < 20
+    assert frames == 3 * 2 + 3  # 12 headings 4 a frame twice (6 frames), then 5 fine ones twice (3)
+    # the fine stage resolves a quarter of the 30 deg spacing; a box is the same after a half turn
+    assert abs(np.angle(np.exp(2j * (search.best - yaw)))) / 2 <= np.radians(7.5) + 1e-9
+    last = fit_body(_template(), which == 0, depth, K, T, START, (search.best,), iters=20)
+    assert np.linalg.norm(last.centre - CENTRE) < 0.8 * CELL_M
 
 
 def test_an_occluded_target_is_placed_by_what_is_visible():
