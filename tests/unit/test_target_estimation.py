@@ -212,3 +212,46 @@ def test_negative_target_settings_are_refused_with_the_setting_named():
     for name in ("target_lag", "reid_frames", "min_hits"):
         with pytest.raises(ValueError, match=name):
             SlamConfig(**{name: -1}).resolved()
+    for name, bad in (("target_gate", -1.0), ("body_yaws", 0)):
+        with pytest.raises(ValueError, match=name):
+            SlamConfig(**{name: bad}).resolved()
+
+
+def test_body_covariance_is_loose_along_the_ray_and_tight_across():
+    from perception.slam.objects import position_sigma_m
+    from perception.slam.system import BODY_SIGMA_M, body_covariance
+
+    ray = np.array([30.0, 40.0, 0.0])  # 50 m away, not along any axis
+    C = body_covariance(ray, 381.0, 0.4, 0.08)
+    u = ray / 50.0
+    along = position_sigma_m(50.0, 381.0, 0.4, 0.08)
+    np.testing.assert_allclose(u @ C @ u, along**2, rtol=1e-9)
+    across = np.array([-0.8, 0.6, 0.0])
+    np.testing.assert_allclose(across @ C @ across, BODY_SIGMA_M**2, rtol=1e-9)
+    np.testing.assert_allclose(C, C.T)
+    assert along > BODY_SIGMA_M
+
+
+def test_a_confirmed_track_refuses_a_measurement_its_filter_cannot_explain():
+    """A mask that stays associated with a confirmed track but measures 10 m off its filter (it
+    took in another target) is refused: the track keeps its state; a close one is taken."""
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    for seen_at, refused in (([0.0, 0.0, 40.0], True), ([0.0, 0.0, 30.3], False)):
+        slam = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", body_templates=""))
+        slam.X, slam.t_ns = [np.eye(4), np.eye(4)], [0, 100_000_000]
+        tr = _lost_track(slam, 1, 8, [0.0, 0.0, 30.0], [0.0, 0.0, 0.0], last_frame=0, t=0.0)
+        tr.hits = 10
+        P = np.array(seen_at)
+        mask = _mask_at(K, P)
+        tr.last_mask = mask
+        depth = np.where(mask, P[2], 0.0).astype(np.float32)
+        slam._masks, slam._refined = {5: mask}, {5}
+        pri = SimpleNamespace(detections=[{"id": 5, "class_id": 8}])
+        slam._objects(1, pri, np.where(mask, 5, 0), depth, None)
+        assert slam.gated == int(refused)
+        if refused:
+            np.testing.assert_allclose(tr.filter.position, [0.0, 0.0, 30.0])
+            assert tr.hits == 10
+        else:
+            assert tr.hits == 11 and tr.filter.position[2] > 30.0
