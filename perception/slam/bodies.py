@@ -45,6 +45,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from perception.slam.objects import _nonzero
+
 DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "assets" / "models" / "target_templates.json"
 VOXEL_M = 0.1
 MIN_HITS = 3  # views a voxel must be seen in
@@ -302,7 +304,7 @@ class _Scene:
     """The mask and depth around one target, on a grid of cells about a voxel wide."""
 
     def __init__(self, mask, depth, K, T_w_c, radius_m: float, voxel_m: float):
-        ys, xs = np.nonzero(mask & (depth > 0))
+        ys, xs = _nonzero(mask, depth)
         self.ok = len(xs) >= 10
         if not self.ok:
             return

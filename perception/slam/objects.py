@@ -346,14 +346,24 @@ class Tracker:
         live = [t for t in self.tracks.values() if frame - t.last_frame <= self.max_gap and t.last_mask is not None]
         tags = list(masks)
         M = np.zeros((len(tags), len(live)))
+        boxes = {tag: bbox(m) for tag, m in masks.items()}
+        areas = {tag: int(m.sum()) for tag, m in masks.items()}
         for b, t in enumerate(live):
             prev = t.last_mask
             if flow_prev is not None and t.last_frame == frame - 1:
                 prev = warp_mask(prev, flow_prev)
+            pb = bbox(prev)
+            if pb is None:
+                continue
+            n_prev = int(prev.sum())
             for a, tag in enumerate(tags):
-                inter = np.logical_and(prev, masks[tag]).sum()
+                mb = boxes[tag]
+                if mb is None or mb[0] >= pb[1] or pb[0] >= mb[1] or mb[2] >= pb[3] or pb[2] >= mb[3]:
+                    continue  # the boxes do not overlap: neither do the masks
+                y0, y1, x0, x1 = max(pb[0], mb[0]), min(pb[1], mb[1]), max(pb[2], mb[2]), min(pb[3], mb[3])
+                inter = int(np.logical_and(prev[y0:y1, x0:x1], masks[tag][y0:y1, x0:x1]).sum())
                 if inter:
-                    M[a, b] = inter / np.logical_or(prev, masks[tag]).sum()
+                    M[a, b] = inter / (n_prev + areas[tag] - inter)
         out: dict[int, Track] = {}
         if M.size:
             ra, rb = linear_sum_assignment(-M)
