@@ -58,7 +58,7 @@ from perception.slam.objects import (
     scene_flow_points,
 )
 from perception.slam.shapes import DEFAULT_OFFSETS, corrected_centre, load_offsets
-from perception.stereo.refine import refine_mask_depth
+from perception.stereo.refine import bbox, refine_mask_depth
 from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
 from sim.geometry import inv_T
@@ -653,7 +653,11 @@ class DynamicSLAM:
         fit = fit_body(
             tpl, mask, depth, self.K, self.X[-1], start, (track.yaw,) if search is None else (), search=search
         )
-        if fit is None or np.linalg.norm(fit.centre - c) > BODY_MAX_SHIFT_M:
+        # the centroid of a target cut by the image border is metres off: there the fit is
+        # checked against its start (the track's prediction) instead
+        box = bbox(mask)
+        cut = box is not None and (box[0] == 0 or box[2] == 0 or box[1] == mask.shape[0] or box[3] == mask.shape[1])
+        if fit is None or np.linalg.norm(fit.centre - (start if cut else c)) > BODY_MAX_SHIFT_M:
             return None
         self.body_fits += 1
         return fit.centre
