@@ -578,12 +578,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not a.data:
         p.error("give --data DIR to learn templates")
-    seqs = sorted(d for d in (Path(a.data) / "train").iterdir() if (d / "meta.json").exists())
+    from perception.slam.shapes import train_sequences
+
+    seqs = train_sequences(a.data, a.sequences)
     if not seqs:
         print(f"{a.data}/train holds no sequences: build one with `bfm dataset`", file=sys.stderr)
         return 2
-    if a.sequences:
-        seqs = seqs[: a.sequences]
     tpls, stats = learn_templates(lambda: _views(seqs, a.frame_step, 300, True), a.voxel)
     extra = {
         "what": "occupied voxels (integer coordinates i: centre (i + 0.5) * voxel_m) of each class's body in the "

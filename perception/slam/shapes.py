@@ -115,6 +115,14 @@ def corrected_centre(
     return out
 
 
+def train_sequences(data: str | Path, limit: int = 0) -> list[Path]:
+    """The sequences of the train split of a `bfm dataset` folder (the first ``limit``; 0 = all);
+    empty when it has none."""
+    root = Path(data) / "train"
+    seqs = sorted(d for d in root.iterdir() if (d / "meta.json").exists()) if root.is_dir() else []
+    return seqs[:limit] if limit else seqs
+
+
 def _stereo_depth(seq, f: int, masks: dict, sgm) -> np.ndarray:
     from perception.stereo.refine import refine_mask_depth
 
@@ -244,12 +252,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not a.data:
         p.error("give --data DIR to learn offsets, or --evaluate SEQ... to score them")
-    seqs = sorted(d for d in (Path(a.data) / "train").iterdir() if (d / "meta.json").exists())
+    seqs = train_sequences(a.data, a.sequences)
     if not seqs:
         print(f"{a.data}/train holds no sequences: build one with `bfm dataset`", file=sys.stderr)
         return 2
-    if a.sequences:
-        seqs = seqs[: a.sequences]
     classes = learn_offsets(seqs, a.frame_step, depth=a.depth)
     blob = {
         "what": "median offset of the visible-point centre (perception.slam.objects.centroid) from the target's "

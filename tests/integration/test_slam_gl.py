@@ -155,3 +155,15 @@ def test_shape_offsets_learn_and_score_on_a_generated_sequence(seq_dir, tmp_path
     without = evaluate_centres([seq_dir], {}, depth="stereo", heading="moving", frame_step=2)
     assert with_offsets["views"] == without["views"] > 0
     assert with_offsets["rmse_m"] < 0.7 * without["rmse_m"]  # measured 0.69 vs 1.38 m
+
+
+def test_body_templates_learn_and_fit_on_a_generated_sequence(seq_dir, tmp_path):
+    from perception.slam.bodies import _views, evaluate_fits, learn_templates, load_templates, save_templates
+    from perception.slam.shapes import load_offsets
+
+    tpls, stats = learn_templates(lambda: _views([seq_dir], 2, 100, False))
+    assert tpls and all(s["voxels"] > 100 for s in stats.values())
+    save_templates(tmp_path / "t.json", tpls, {"what": "test"})
+    r = evaluate_fits([seq_dir], load_templates(tmp_path / "t.json"), load_offsets(), depth="gt", frame_step=2)
+    assert r["views"] > 0
+    assert r["body_rmse_m"] < 0.6 * r["centroid_rmse_m"]  # measured 0.37 vs 1.33 m (33 views)
