@@ -46,6 +46,7 @@ import cv2
 import numpy as np
 
 from perception.slam.objects import _nonzero
+from sim.geometry import rpy_to_rot
 
 DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "assets" / "models" / "target_templates.json"
 VOXEL_M = 0.1
@@ -103,8 +104,8 @@ class BodyTemplate:
 
 
 def rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    """Rotation about the world z axis by yaw (rad)."""
+    return rpy_to_rot(0.0, 0.0, yaw)
 
 
 # --------------------------------------------------------------------------- files

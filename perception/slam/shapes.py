@@ -35,17 +35,12 @@ import numpy as np
 
 from perception.slam.objects import centroid
 from sim import format as fmt
-from sim.geometry import quat_to_rot
+from sim.geometry import quat_to_rot, rpy_to_rot
 
 DEFAULT_OFFSETS = Path(__file__).resolve().parents[2] / "assets" / "models" / "target_offsets.json"
 GROUND_CLASSES = {1, 2, 3, 6, 7, 8}  # they drive forward: heading = direction of the velocity
 AZIMUTH_BINS = 8
 MIN_BIN_SAMPLES = 8
-
-
-def _rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def view_azimuth(R_world_obj: np.ndarray, centre: np.ndarray, cam: np.ndarray) -> float:
@@ -102,7 +97,7 @@ def corrected_centre(
         off = {"offset": np.asarray(off, float), "view": None, "azimuth": None}
     moving = velocity is not None and class_id in GROUND_CLASSES and np.hypot(velocity[0], velocity[1]) >= 1.0
     if moving:
-        R = _rot_z(float(np.arctan2(velocity[1], velocity[0])))
+        R = rpy_to_rot(0.0, 0.0, float(np.arctan2(velocity[1], velocity[0])))
         o = off["offset"]
         if off["azimuth"] is not None and cam is not None:
             i, j, w = _bin_weights(view_azimuth(R, c, cam))
