@@ -24,8 +24,10 @@ only its cab. This module places the class's whole body instead:
   12 around the circle and then 5 around the best, and keeps the best.
 
 Per-frame centre error on GT masks against the centroid model (``--evaluate``, true headings,
-every 3rd frame): with GT depth default 1.41 -> 0.25 m, convoy 0.77 -> 0.13 m, urban 1.41 ->
-0.27 m; with the stereo depth SLAM uses, what is left is mostly the depth along the viewing ray.
+every 3rd frame): with GT depth default 1.41 -> 0.47 m, convoy 0.77 -> 0.13 m, urban 1.41 ->
+0.28 m; with the stereo depth SLAM uses, what is left is mostly the depth along the viewing ray
+(convoy: 0.17 m on each mask's best disparity plane of the GT depth, ``--depth plane``; 0.97 m on
+the stereo planes, ``--depth stereo``).
 
     python -m perception.slam.bodies --data runs/data/shapes-v1          # learn, writes assets/models/
     python -m perception.slam.bodies --evaluate runs/cache/convoy-*      # score per-frame centres
@@ -51,9 +53,10 @@ from sim.geometry import rpy_to_rot
 DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "assets" / "models" / "target_templates.json"
 VOXEL_M = 0.1
 MIN_HITS = 3  # views a voxel must be seen in
-# share of the views that see a voxel where it is occupied, for the body (per-frame centre RMSE on
-# GT depth, default / convoy / urban / air-threat: 0.5 -> 0.38 / 0.11 / 0.44 / 0.48 m, 0.7 -> 0.38 /
-# 0.11 / 0.34 / 0.47 m, 0.85 -> 0.35 / 0.13 / 0.56 / 0.45 m)
+# share of the views that see a voxel where it is occupied, for the body. Per-frame centre RMSE
+# on GT depth when it was chosen (before the damped steps), default / convoy / urban / air-threat:
+# 0.5 -> 0.38 / 0.11 / 0.44 / 0.48 m, 0.7 -> 0.38 / 0.11 / 0.34 / 0.47 m, 0.85 -> 0.35 / 0.13 /
+# 0.56 / 0.45 m
 MIN_OCCUPANCY = 0.7
 # below MIN_OCCUPANCY but above this: swept by a moving part (a gun, a rack). With 0.1 the raised
 # rack of a parked launcher was not in the envelope and pulled the fit up: default's launcher
@@ -62,10 +65,11 @@ MIN_SWEPT = 0.03
 CARVE_MARGIN_M = 0.3  # a ray passing this far beyond a voxel sees it empty
 OUTLIER_M = 1.5  # silhouette mismatches farther from the body than this are not its own
 SCREEN_ITERATIONS = 6  # per heading hypothesis (with 3 the parked launcher of default came out 180 deg off)
-# the fit's cells are this many template voxels wide (the template thinned to match): per-frame
-# centre RMSE on GT depth (--evaluate, default / convoy / urban) 1 -> 0.25 / 0.11 / 0.31 m,
-# 1.5 -> 0.25 / 0.13 / 0.27 m, 2 -> 0.31 / 0.18 / 0.38 m; fit time on default's 60 frames 2.55 /
-# 1.61 / 1.15 s
+# the fit's cells are this many template voxels wide (the template thinned to match). Per-frame
+# centre RMSE on GT depth (--evaluate --depth gt, default / convoy / urban): 1 -> 0.37 / 0.11 /
+# 0.29 m, 1.5 -> 0.47 / 0.13 / 0.28 m, 2 -> 0.48 / 0.18 / 0.37 m. `bfm slam` on default (GT
+# priors): body fit 40.7 / 27.1 / 20.5 ms per frame, target RMSE 0.65 / 0.74 / 0.74 m; 1.5 keeps
+# SLAM above 10 frames/s
 CELL_VOXELS = 1.5
 PAD_M = 2.5  # the fit's grid leaves room for a start this far off (beyond it: unknown)
 
@@ -468,6 +472,19 @@ def heading_yaws(n: int) -> tuple[float, ...]:
     return tuple(2 * np.pi * i / n for i in range(n))
 
 
+def _plane_depth(depth: np.ndarray, masks: dict[int, np.ndarray], fx_baseline: float) -> np.ndarray:
+    """``depth`` with each mask's pixels on the mask's least-squares disparity plane."""
+    out = depth.copy()
+    for m in masks.values():
+        ys, xs = np.nonzero(m & (depth > 0))
+        if len(xs) < 3:
+            continue
+        A = np.column_stack([xs, ys, np.ones(len(xs))]).astype(float)
+        theta = np.linalg.lstsq(A, fx_baseline / depth[ys, xs], rcond=None)[0]
+        out[ys, xs] = fx_baseline / np.maximum(A @ theta, 1e-6)
+    return out
+
+
 def evaluate_fits(
     seq_dirs: list[Path],
     templates: dict[int, BodyTemplate],
@@ -479,16 +496,18 @@ def evaluate_fits(
     yaw_hypotheses: int = 12,
 ) -> dict:
     """Per-frame centre error (m) on ground-truth masks of the centroid model (shapes.py) and of the
-    body fit started from it, without filtering. depth: stereo (SGM + mask planes, as SLAM) | gt;
-    heading: gt (true yaw) | none (``yaw_hypotheses`` headings tried)."""
+    body fit started from it, without filtering. depth: stereo (SGM + mask planes, as SLAM) | gt |
+    plane (each mask's least-squares disparity plane of the ground-truth depth: what the object
+    stereo could give at best); heading: gt (true yaw) | none (``yaw_hypotheses`` headings searched
+    over frames, as SLAM does for a parked target)."""
     from perception.slam.objects import centroid
-    from perception.slam.shapes import corrected_centre
-    from perception.stereo.refine import refine_mask_depth
+    from perception.slam.shapes import _stereo_depth, corrected_centre
     from perception.stereo.sgm import SGMStereo
     from sim import format as fmt
+    from sim.geometry import quat_to_rot
 
-    if depth not in ("stereo", "gt") or heading not in ("gt", "none"):
-        raise ValueError(f"depth must be stereo|gt and heading gt|none, got {depth!r}, {heading!r}")
+    if depth not in ("stereo", "gt", "plane") or heading not in ("gt", "none"):
+        raise ValueError(f"depth must be stereo|gt|plane and heading gt|none, got {depth!r}, {heading!r}")
     per: dict[int, list[tuple[float, float]]] = {}
     for sd in seq_dirs:
         searches: dict[int, HeadingSearch] = {}
@@ -501,18 +520,19 @@ def evaluate_fits(
                 continue
             inst = seq.instance(f)
             masks = {int(obj["instance_id"][k]): inst == int(obj["instance_id"][k]) for k in rows}
-            if depth == "gt":
-                d = seq.depth_m(f)
+            if depth == "stereo":
+                d = _stereo_depth(seq, f, masks, sgm)
             else:
-                left, right = seq.rgb(f, 0), seq.rgb(f, 1)
-                d = refine_mask_depth(sgm(left, right), left, right, masks, seq.meta.K[0, 0] * seq.meta.baseline_m)[0]
+                d = seq.depth_m(f)
+                if depth == "plane":
+                    d = _plane_depth(d, masks, seq.meta.K[0, 0] * seq.meta.baseline_m)
             cam = T[f][:3, 3]
             for k in rows:
                 iid = int(obj["instance_id"][k])
                 c_id = cls[iid]
                 P = np.array([obj["x"][k], obj["y"][k], obj["z"][k]])
-                q = np.array([obj["qw"][k], obj["qx"][k], obj["qy"][k], obj["qz"][k]])
-                yaw = float(np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2)))
+                R = quat_to_rot(np.array([obj["qw"][k], obj["qx"][k], obj["qy"][k], obj["qz"][k]]))
+                yaw = float(np.arctan2(R[1, 0], R[0, 0]))
                 c = centroid(masks[iid], d, seq.meta.K, T[f], c_id)
                 if c is None:
                     continue
@@ -558,7 +578,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--voxel", type=float, default=VOXEL_M, help="voxel size, m")
     p.add_argument("--evaluate", nargs="+", metavar="SEQ", help="instead: score per-frame centres on these sequences")
     p.add_argument("--templates", default=str(DEFAULT_TEMPLATES), help="with --evaluate: the templates to score")
-    p.add_argument("--depth", choices=("stereo", "gt"), default="stereo", help="with --evaluate")
+    p.add_argument(
+        "--depth", choices=("stereo", "gt", "plane"), default="stereo", help="with --evaluate (plane: GT-depth planes)"
+    )
     p.add_argument("--heading", choices=("gt", "none"), default="gt", help="with --evaluate")
     a = p.parse_args(argv)
     if a.evaluate:
@@ -581,10 +603,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error("give --data DIR to learn templates")
     from perception.slam.shapes import train_sequences
 
-    seqs = train_sequences(a.data, a.sequences)
-    if not seqs:
-        print(f"{a.data}/train holds no sequences: build one with `bfm dataset`", file=sys.stderr)
-        return 2
+    try:
+        seqs = train_sequences(a.data, a.sequences)
+    except ValueError as e:
+        p.error(str(e))
     tpls, stats = learn_templates(lambda: _views(seqs, a.frame_step, 300, True), a.voxel)
     extra = {
         "what": "occupied voxels (integer coordinates i: centre (i + 0.5) * voxel_m) of each class's body in the "

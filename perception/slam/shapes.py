@@ -112,9 +112,11 @@ def corrected_centre(
 
 def train_sequences(data: str | Path, limit: int = 0) -> list[Path]:
     """The sequences of the train split of a `bfm dataset` folder (the first ``limit``; 0 = all);
-    empty when it has none."""
+    ValueError, naming the fix, when it has none."""
     root = Path(data) / "train"
     seqs = sorted(d for d in root.iterdir() if (d / "meta.json").exists()) if root.is_dir() else []
+    if not seqs:
+        raise ValueError(f"{data}/train holds no sequences: build one with `bfm dataset`")
     return seqs[:limit] if limit else seqs
 
 
@@ -247,10 +249,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not a.data:
         p.error("give --data DIR to learn offsets, or --evaluate SEQ... to score them")
-    seqs = train_sequences(a.data, a.sequences)
-    if not seqs:
-        print(f"{a.data}/train holds no sequences: build one with `bfm dataset`", file=sys.stderr)
-        return 2
+    try:
+        seqs = train_sequences(a.data, a.sequences)
+    except ValueError as e:
+        p.error(str(e))
     classes = learn_offsets(seqs, a.frame_step, depth=a.depth)
     blob = {
         "what": "median offset of the visible-point centre (perception.slam.objects.centroid) from the target's "
