@@ -129,8 +129,14 @@ class SlamConfig:
     # the offset-corrected centroid; "" = the centroid alone
     body_templates: str = str(DEFAULT_TEMPLATES)
     body_yaws: int = 12  # headings screened while a target's heading is unknown
+    # the IMU's prior on each frame-to-frame motion (loose mode). The rotation sigma is about what
+    # the gyro's noise and an uncorrected 2e-3 rad/s bias leave over a 0.1 s interval (0.012 deg),
+    # with margin; 0.3 deg left the far-range UAV's rotation to its vision. ATE, GT priors, 60
+    # frames, sigma 0.3 / 0.05 / 0.02 / 0.015 deg: air-threat 0.689 / 0.221 / 0.158 / 0.155 m,
+    # convoy 0.011 / 0.009 / 0.007 / 0.005, default 0.024 / 0.024 / 0.026 / 0.028, urban 0.032 /
+    # 0.033 / 0.031 / 0.030. Translation tighter than 0.05 m makes air-threat worse (0.02 m: 0.33 m)
     imu_prior_sigma_m: float = 0.05
-    imu_prior_sigma_deg: float = 0.3
+    imu_prior_sigma_deg: float = 0.02
     map_every: int = 5
     map_voxel_m: float = 0.25  # one static map point per voxel of this size
     # GTSAM sliding window: measured it helps far-range views (air-threat ATE 0.69 -> 0.42 m, 0.18 m
@@ -384,14 +390,13 @@ class DynamicSLAM:
         else:
             idx, uv, cur_idx = fe.descriptor_matches(sub, feats)
         P = fe.backproject(self.K, sub.uv[idx], sub.depth[idx]) if len(idx) else np.zeros((0, 3))
-        guess, imu_pred = self._predict(k)
+        guess, prior = self._predict(k)
         T, inl = fe.pnp(self.K, P, uv, guess, cfg.reproj_px, seed=cfg.seed + k)
         if T is None or inl.sum() < cfg.min_inliers:
             self.lost.append(k)
             return X_prev @ inv_T(guess)
-        if imu_pred is not None:
-            info = np.diag([1 / cfg.imu_prior_sigma_m**2] * 3 + [1 / np.radians(cfg.imu_prior_sigma_deg) ** 2] * 3)
-            T = fe.refine_lm(self.K, P[inl], uv[inl], T, prior=(imu_pred, info))
+        if prior is not None:
+            T = fe.refine_lm(self.K, P[inl], uv[inl], T, prior=prior)
         X = X_prev @ inv_T(T)
         ok = inl & (cur_idx >= 0)  # inlier matches continue their landmark's track
         feats.track[cur_idx[ok]] = sub.track[idx[ok]]
@@ -433,17 +438,26 @@ class DynamicSLAM:
             self.v, self.bias = wf.v, wf.bias
 
     def _predict(self, k: int):
-        """(guess of T_ck_ck-1, the IMU's prediction of it or None)."""
+        """(guess of T_ck_ck-1, the IMU's prior on it: (T, 6x6 information on (rho, phi)) or None).
+        Once the IMU is initialised (gravity, velocity) it predicts the whole motion; before, the
+        gyro alone predicts the rotation (it needs neither) and the translation keeps the
+        constant-velocity guess with no information."""
+        cfg = self.cfg
         X_prev = self.X[-1]
         # constant velocity: camera k-1 -> k moves as camera k-2 -> k-1 did
         guess = inv_T(self.X[-1]) @ self.X[-2] if len(self.X) >= 2 else np.eye(4)
-        if self.imu_on and self.imu_ready:
-            pim = self._preintegrated(k)
+        if not self.imu_on or len(self.imu.t) == 0:
+            return guess, None
+        pim = self._preintegrated(k)
+        info_rot = 1 / np.radians(cfg.imu_prior_sigma_deg) ** 2
+        if self.imu_ready:
             T_wb, _ = predict(pim, X_prev @ self.T_cam_body, self.v, self.bias)
-            X_pred = T_wb @ inv_T(self.T_cam_body)
-            T_pred = inv_T(X_pred) @ X_prev
-            return T_pred, T_pred
-        return guess, None
+            T_pred = inv_T(T_wb @ inv_T(self.T_cam_body)) @ X_prev
+            return T_pred, (T_pred, np.diag([1 / cfg.imu_prior_sigma_m**2] * 3 + [info_rot] * 3))
+        R_cb = self.T_cam_body[:3, :3]
+        guess = guess.copy()
+        guess[:3, :3] = R_cb @ np.asarray(pim.deltaRij().matrix()).T @ R_cb.T
+        return guess, (guess, np.diag([0.0] * 3 + [info_rot] * 3))
 
     def _preintegrated(self, k: int):
         """The IMU preintegrated over frames k-1 -> k (computed once per interval)."""

@@ -142,6 +142,37 @@ def test_preintegration_predicts_gtsam_scenario():
     np.testing.assert_allclose(v1, sc.velocity_n(0.6), atol=2e-3)
 
 
+def test_gyro_predicts_the_rotation_before_the_imu_is_initialised():
+    """Before gravity and velocity are known, the prior on the frame-to-frame motion is the gyro's
+    rotation (through the camera mount), with no say on the translation."""
+    from types import SimpleNamespace
+
+    import gtsam
+
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    sc = gtsam.ConstantTwistScenario(np.array([0.3, -0.5, 1.2]), np.array([3.0, 0.2, 0.1]))
+    runner = gtsam.ScenarioRunner(sc, preint_params({}), 0.005, gtsam.imuBias.ConstantBias())
+    stream = _scenario_imu(sc, runner, 1.0)
+    imu = {"t_ns": stream.t, **{f"w{c}": stream.w[:, j] for j, c in enumerate("xyz")}}
+    imu.update({f"a{c}": stream.a[:, j] for j, c in enumerate("xyz")})
+    T_body_cam = make_T(so3_exp([-np.pi / 2 + 0.2, 0.1, -np.pi / 2]), [0.3, 0.0, -0.2])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=T_body_cam, raw={})
+    slam = DynamicSLAM(meta, SlamConfig(class_offsets="", body_templates=""), imu=imu)
+    t0, t1 = 0.4, 0.5
+    slam.t_ns = [int(t0 * 1e9), int(t1 * 1e9)]
+    # the frame before moved otherwise: a constant-velocity guess would be off by degrees
+    X0 = sc.pose(t0).matrix() @ T_body_cam
+    slam.X = [X0 @ make_T(so3_exp([0.0, 0.05, 0.0]), [0.1, 0, 0]), X0]
+    guess, (T_prior, info) = slam._predict(1)
+    assert not slam.imu_ready
+    X1 = sc.pose(t1).matrix() @ T_body_cam
+    T_true = inv_T(X1) @ slam.X[1]  # camera k-1 -> k
+    assert rot_angle_deg(guess[:3, :3].T @ T_true[:3, :3]) < 1e-3
+    np.testing.assert_allclose(T_prior, guess)
+    assert np.all(info[:3, :3] == 0) and np.all(np.diag(info)[3:] > 0)
+
+
 def test_visual_inertial_init_recovers_gravity_and_velocity():
     import gtsam
 
