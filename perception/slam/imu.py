@@ -75,8 +75,13 @@ class ImuStream:
             self.t, self.w, self.a = self.t[i:], self.w[i:], self.a[i:]
 
     def preintegrate(self, params, t0_ns: int, t1_ns: int, bias=None):
-        """PreintegratedImuMeasurements over [t0, t1): each sample holds until the next one
-        (PreintegratedCombinedMeasurements where ``params`` are combined_params)."""
+        """PreintegratedImuMeasurements over [t0, t1) (PreintegratedCombinedMeasurements where
+        ``params`` are combined_params). The samples are instantaneous rates: between two of them
+        the rate is taken as linear, and each piece integrates the value at its middle (second
+        order; past the last sample it holds). Holding each sample until the next instead (first
+        order) errs where the rate changes: the gyro's frame-to-frame rotation against the ground
+        truth on `default` (a 130 deg/s turn; true bias removed), worst frame 0.10 -> 0.013 deg,
+        median 0.013 -> 0.005 deg."""
         import gtsam
 
         bias = bias or gtsam.imuBias.ConstantBias()
@@ -89,8 +94,14 @@ class ImuStream:
         for i in range(i0, i1):
             a = max(self.t[i], t0_ns)
             b = min(self.t[i + 1] if i + 1 < len(self.t) else t1_ns, t1_ns)
-            if b > a:
-                pim.integrateMeasurement(self.a[i], self.w[i], (b - a) * 1e-9)
+            if b <= a:
+                continue
+            acc, gyro = self.a[i], self.w[i]
+            if i + 1 < len(self.t):
+                f = (0.5 * (a + b) - self.t[i]) / (self.t[i + 1] - self.t[i])
+                acc = acc + f * (self.a[i + 1] - acc)
+                gyro = gyro + f * (self.w[i + 1] - gyro)
+            pim.integrateMeasurement(acc, gyro, (b - a) * 1e-9)
         return pim
 
 

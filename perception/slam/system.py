@@ -132,9 +132,10 @@ class SlamConfig:
     # the IMU's prior on each frame-to-frame motion (loose mode). The rotation sigma is about what
     # the gyro's noise and an uncorrected 2e-3 rad/s bias leave over a 0.1 s interval (0.012 deg),
     # with margin; 0.3 deg left the far-range UAV's rotation to its vision. ATE, GT priors, 60
-    # frames, sigma 0.3 / 0.05 / 0.02 / 0.015 deg: air-threat 0.689 / 0.221 / 0.158 / 0.155 m,
-    # convoy 0.011 / 0.009 / 0.007 / 0.005, default 0.024 / 0.024 / 0.026 / 0.028, urban 0.032 /
-    # 0.033 / 0.031 / 0.030. Translation tighter than 0.05 m makes air-threat worse (0.02 m: 0.33 m)
+    # frames, sigma 0.3 / 0.05 / 0.02 / 0.015 / 0.01 deg: air-threat 0.688 / 0.224 / 0.152 / 0.148
+    # / 0.145 m, convoy 0.010 / 0.009 / 0.007 / 0.005 / 0.004, urban 0.034 / 0.032 / 0.029 / 0.027
+    # / 0.024, default 0.024 / 0.024 / 0.025 / 0.026 / 0.029. The translation sigma hardly matters
+    # (0.03 to 1 m: air-threat 0.185 to 0.146 m, the others within 1 mm)
     imu_prior_sigma_m: float = 0.05
     imu_prior_sigma_deg: float = 0.02
     map_every: int = 5

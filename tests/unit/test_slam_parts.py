@@ -142,6 +142,22 @@ def test_preintegration_predicts_gtsam_scenario():
     np.testing.assert_allclose(v1, sc.velocity_n(0.6), atol=2e-3)
 
 
+def test_preintegration_follows_a_changing_rate():
+    """A yaw rate ramping at 20 rad/s^2 (a turn's onset), sampled at 200 Hz, frames not on the
+    samples: the rotation over a frame comes out to 1e-6 rad (holding each sample would err by
+    alpha * dt_sample * T / 2 = 5e-3 rad)."""
+    hz, alpha, w0 = 200.0, 20.0, 0.3
+    t = np.arange(0, 1.0 + 1e-9, 1 / hz)
+    d = {"t_ns": np.rint(t * 1e9).astype(np.int64), "wx": 0 * t, "wy": 0 * t, "wz": w0 + alpha * t}
+    d.update({"ax": 0 * t, "ay": 0 * t, "az": 9.81 + 0 * t})
+    imu = ImuStream(d)
+    t0, t1 = 0.2013, 0.3013
+    pim = imu.preintegrate(preint_params({}), int(t0 * 1e9), int(t1 * 1e9))
+    yaw = np.asarray(pim.deltaRij().ypr())[0]
+    expected = w0 * (t1 - t0) + 0.5 * alpha * (t1**2 - t0**2)
+    assert abs(yaw - expected) < 1e-6
+
+
 def test_gyro_predicts_the_rotation_before_the_imu_is_initialised():
     """Before gravity and velocity are known, the prior on the frame-to-frame motion is the gyro's
     rotation (through the camera mount), with no say on the translation."""
