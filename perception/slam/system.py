@@ -17,8 +17,9 @@ Modes: ``full`` (masks, flow, IMU, targets) and ``static`` (the static-world bas
 spirit of ORB-SLAM2 stereo: descriptor matching only, no masks, no flow, no IMU, no targets).
 The ablations switch single parts off (``use_flow``, ``use_masks``, ``imu="off"``).
 
-Run output (DESIGN.md): trajectory.tum (T_world_cam0, world = gravity-aligned once the IMU is
-initialised, origin at the first camera), targets.csv, map.ply, run.json.
+Run output (DESIGN.md): trajectory.tum (T_world_cam0; origin at the first camera, world z up
+along the first accelerometer sample, refined by the visual-inertial initialisation; without the
+IMU the first camera's frame), targets.csv, map.ply, run.json.
 ``imu="tight"`` puts the IMU into the GTSAM window instead (CombinedImuFactor between consecutive
 frames with velocity and bias states, perception/slam/backend.py); it turns the window on.
 """
@@ -61,7 +62,7 @@ from perception.slam.shapes import DEFAULT_OFFSETS, corrected_centre, load_offse
 from perception.stereo.refine import bbox, refine_mask_depth
 from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
-from sim.geometry import inv_T
+from sim.geometry import inv_T, make_T, so3_exp
 
 BODY_MAX_SHIFT_M = 3.0  # a body fit farther than this from the centroid estimate is not trusted
 # the filter's noise of a body-fit centre across the viewing ray (m). Per frame the fit errs by
@@ -322,7 +323,7 @@ class DynamicSLAM:
         self.next_landmark += len(feats.uv)
         self._toc("features", t)
         t = self._tic()
-        X = np.eye(4) if k == 0 else self._track(k, prev, feats)
+        X = self._first_pose(t_ns) if k == 0 else self._track(k, prev, feats)
         self.X.append(X)
         self._toc("pose", t)
         if self.window is not None:
@@ -437,6 +438,29 @@ class DynamicSLAM:
         self.imu_windows += int(bool(refined) and self.window.imu_factors > 0)
         if self._window_v:
             self.v, self.bias = wf.v, wf.bias
+
+    def _first_pose(self, t_ns: int) -> np.ndarray:
+        """T_world_cam0 of the first frame: at the origin, with the world's z up along the
+        accelerometer's specific force at t_ns (its last sample by then, as online: gravity while
+        the agent does not accelerate hard). The bodies and offsets then see the world's up from
+        the start instead of after the visual-inertial initialisation, which refines it. Target
+        RMSE, GT priors, 60 frames, the camera's frame as the first pose -> this: default 0.70 ->
+        0.32 m, convoy 0.47 -> 0.40 m, urban 1.60 -> 1.51 m, air-threat 3.31 -> 3.45 m (its
+        targets, 90-160 m away, move with the stereo noise). Without the IMU: the camera's frame."""
+        if not self.imu_on or len(self.imu.t) == 0:
+            return np.eye(4)
+        i = int(np.searchsorted(self.imu.t, t_ns, side="right")) - 1  # the last sample by t_ns
+        if i < 0:
+            return np.eye(4)
+        f = self.imu.a[i]
+        n = float(np.linalg.norm(f))
+        if not 0.5 * 9.81 < n < 1.5 * 9.81:
+            return np.eye(4)
+        up = f / n
+        axis = np.cross(up, [0.0, 0.0, 1.0])
+        ang = float(np.arctan2(np.linalg.norm(axis), up[2]))
+        R_wb = so3_exp(axis / max(np.linalg.norm(axis), 1e-12) * ang) if ang > 1e-9 else np.eye(3)
+        return make_T(R_wb @ self.meta.T_body_cam0[:3, :3], np.zeros(3))
 
     def _predict(self, k: int):
         """(guess of T_ck_ck-1, the IMU's prior on it: (T, 6x6 information on (rho, phi)) or None).

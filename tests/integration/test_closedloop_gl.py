@@ -101,7 +101,10 @@ def test_perception_wrapper_adds_the_estimate_to_the_observation(tmp_path):
     live = PerceptionWrapper(env, priors="gt")
     obs, info = live.reset(seed=0)
     assert live.observation_space.contains(obs)
-    np.testing.assert_allclose(obs["pose_estimate"], np.eye(4))
+    # the first estimate: at the origin, the world's z up along the first accelerometer sample
+    X0, T_gt = obs["pose_estimate"], np.asarray(info["T_world_cam0"])
+    np.testing.assert_allclose(X0[:3, 3], 0.0)
+    np.testing.assert_allclose(X0[:3, :3].T @ [0, 0, 1], T_gt[:3, :3].T @ [0, 0, 1], atol=0.01)
     for _ in range(5):  # a track is reported once confirmed by 5 measurements (SlamConfig.min_hits)
         obs, *_ = live.step(np.array([0.4, 0.0], np.float32))
         assert live.observation_space.contains(obs)

@@ -158,6 +158,31 @@ def test_preintegration_follows_a_changing_rate():
     assert abs(yaw - expected) < 1e-6
 
 
+def test_first_pose_puts_the_world_up_along_gravity():
+    """The first frame's pose has the world's z along the accelerometer's specific force (a body
+    at rest, tilted), through the camera mount; without an IMU it is the camera's frame."""
+    from types import SimpleNamespace
+
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    R_wb = so3_exp([0.2, -0.3, 1.1])  # the body's true attitude (yaw is unobservable, any is fine)
+    f_b = R_wb.T @ np.array([0.0, 0.0, 9.81])
+    t = np.arange(0, 0.2, 0.005)
+    imu = {"t_ns": np.rint(t * 1e9).astype(np.int64)}
+    imu.update({f"w{c}": 0 * t for c in "xyz"})
+    imu.update({f"a{c}": f_b[j] + 0 * t for j, c in enumerate("xyz")})
+    T_body_cam = make_T(so3_exp([-np.pi / 2 + 0.2, 0.1, -np.pi / 2]), [0.3, 0.0, -0.2])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=T_body_cam, raw={})
+    X0 = DynamicSLAM(meta, SlamConfig(class_offsets="", body_templates=""), imu=imu)._first_pose(0)
+    np.testing.assert_allclose(X0[:3, 3], 0.0)
+    R_wb_est = X0[:3, :3] @ T_body_cam[:3, :3].T
+    np.testing.assert_allclose(R_wb_est @ f_b, [0, 0, 9.81], atol=1e-9)
+    np.testing.assert_allclose(R_wb_est.T @ [0, 0, 1], R_wb.T @ [0, 0, 1], atol=1e-9)
+    assert np.allclose(
+        DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", body_templates=""))._first_pose(0), np.eye(4)
+    )
+
+
 def test_gyro_predicts_the_rotation_before_the_imu_is_initialised():
     """Before gravity and velocity are known, the prior on the frame-to-frame motion is the gyro's
     rotation (through the camera mount), with no say on the translation."""
