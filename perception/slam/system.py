@@ -496,6 +496,9 @@ class DynamicSLAM:
         t0, t1 = self.t_ns[k - 1], self.t_ns[k]
         pim = self._preintegrated(k)
         if not self.imu_ready:
+            if k in self.lost:  # a lost frame's pose is a guess: the initialisation starts after it
+                self.pims, self.init_start = [], k
+                return
             self.pims.append(pim)  # interval i of the window is frames init_start + i -> + i + 1
             if len(self.pims) >= cfg.init_frames:
                 Tb = [x @ self.T_cam_body for x in self.X[self.init_start :]]
@@ -625,7 +628,7 @@ class DynamicSLAM:
         for tag, track in assoc.items():
             track.votes[cls[tag]] += 1
             c = centroid(masks[tag], depth, self.K, self.X[-1], track.class_id)
-            if c is None:
+            if c is None or not np.all(np.isfinite(c)):
                 continue
             tests = self.moving.get(track.id, [])
             moving = int(sum(tests[-3:]) * 2 > len(tests[-3:])) if tests else 0

@@ -183,6 +183,35 @@ def test_first_pose_puts_the_world_up_along_gravity():
     )
 
 
+def test_imu_initialisation_waits_for_tracked_frames():
+    """The visual-inertial initialisation takes ``init_frames`` consecutive tracked frames: a lost
+    frame's pose (a guess) restarts it, so gravity and velocity never come from guesses."""
+    from types import SimpleNamespace
+
+    import gtsam
+
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    sc = gtsam.ConstantTwistScenario(np.array([0.0, 0.05, 0.2]), np.array([4.0, 0.0, 0.3]))
+    runner = gtsam.ScenarioRunner(sc, preint_params({}), 0.005, gtsam.imuBias.ConstantBias())
+    stream = _scenario_imu(sc, runner, 3.0)
+    imu = {"t_ns": stream.t, **{f"w{c}": stream.w[:, j] for j, c in enumerate("xyz")}}
+    imu.update({f"a{c}": stream.a[:, j] for j, c in enumerate("xyz")})
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    slam = DynamicSLAM(meta, SlamConfig(class_offsets="", body_templates=""), imu=imu)
+    ready_at = None
+    for k in range(25):
+        slam.t_ns.append(int(round(k * 0.1 * 1e9)))
+        slam.X.append(sc.pose(k * 0.1).matrix())
+        if k == 6:
+            slam.lost.append(k)
+        if k > 0:
+            slam._imu_update(k)
+        if slam.imu_ready and ready_at is None:
+            ready_at = k
+    assert ready_at == 6 + SlamConfig().init_frames
+
+
 def test_gyro_predicts_the_rotation_before_the_imu_is_initialised():
     """Before gravity and velocity are known, the prior on the frame-to-frame motion is the gyro's
     rotation (through the camera mount), with no say on the translation."""
