@@ -199,6 +199,7 @@ def cmd_slam(a: argparse.Namespace) -> int:
         object_stereo=not a.no_object_stereo,
         target_lag=a.target_lag,
         reid_frames=a.reid_frames,
+        min_target_px=a.min_target_px,
         **({"body_templates": ""} if a.no_body_fit else {}),
     )
     r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite, feed=a.feed)
@@ -383,6 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sl.add_argument(
         "--reid-frames", type=int, default=30, metavar="N", help="how long a lost target's track may be taken up again"
+    )
+    sl.add_argument(
+        "--min-target-px", type=int, default=30, metavar="N", help="smallest mask that gives a target a position"
     )
     sl.add_argument("--feed", metavar="HOST:PORT", help="publish a JSON line per frame to local subscribers")
     sl.add_argument("--overwrite", action="store_true")

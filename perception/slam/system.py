@@ -122,6 +122,14 @@ class SlamConfig:
     # with learned priors, no gate / 16.3 / 30: convoy 3.47 / 2.52 / 2.71 m, urban 3.88 / 3.51 /
     # 3.47 m, default 1.33 / 1.67 / 1.33 m, air-threat 3.83 / 3.36 / 3.83 m; GT priors unchanged by 30
     target_gate: float = 30.0
+    # a mask of fewer pixels gives its track no position measurement (its class vote still
+    # counts): at 640x480 that is under ~6x6 px, a target 150 m away, where the mask's disparity
+    # (1-1.5 px) cannot be fitted and SGM's errs by tens of metres; the learned detector, which runs
+    # at 320x240, does not find such targets at all. Target RMSE / IDF1, GT priors, 60 frames, for
+    # 0 / 30 / 60 / 120 px: air-threat 3.45 / 2.87 / 2.81 / 2.73 m, 0.75 / 0.76 / 0.69 / 0.68; urban
+    # 1.51 / 1.41 / 1.16 / 0.78 m, 0.91 / 0.92 / 0.89 / 0.85; convoy 0.40 / 0.37 / 0.34 / 0.30 m,
+    # 0.95 / 0.95 / 0.95 / 0.92; default 0.32 m throughout. Larger floors buy RMSE with coverage
+    min_target_px: int = 30
     # per-class offsets of the visible centre from the target's centre, learned on the training
     # split (perception/slam/shapes.py); "" = none
     class_offsets: str = str(DEFAULT_OFFSETS)
@@ -154,7 +162,7 @@ class SlamConfig:
             raise ValueError(f"backend must be window or none, got {self.backend!r}")
         if self.imu not in ("loose", "tight", "off"):
             raise ValueError(f"imu must be loose, tight or off, got {self.imu!r}")
-        for name in ("target_lag", "reid_frames", "min_hits", "target_gate"):
+        for name in ("target_lag", "reid_frames", "min_hits", "target_gate", "min_target_px"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
         if self.mode == "static":
@@ -627,6 +635,8 @@ class DynamicSLAM:
         self.assoc = {k: assoc, k - 1: self.assoc.get(k - 1, {})}
         for tag, track in assoc.items():
             track.votes[cls[tag]] += 1
+            if int(masks[tag].sum()) < cfg.min_target_px:
+                continue  # too few pixels to place it: the track keeps its vote, coasts on its filter
             c = centroid(masks[tag], depth, self.K, self.X[-1], track.class_id)
             if c is None or not np.all(np.isfinite(c)):
                 continue
@@ -723,6 +733,8 @@ class DynamicSLAM:
         cam = self.X[-1][:3, 3]
         cost = np.full((len(new), len(cands)), np.inf)
         for a, tag in enumerate(new):
+            if int(masks[tag].sum()) < self.cfg.min_target_px:
+                continue
             c = centroid(masks[tag], depth, self.K, self.X[-1], cls[tag])
             if c is None:
                 continue

@@ -255,3 +255,22 @@ def test_a_confirmed_track_refuses_a_measurement_its_filter_cannot_explain():
             assert tr.hits == 10
         else:
             assert tr.hits == 11 and tr.filter.position[2] > 30.0
+
+
+def test_a_mask_too_small_to_place_gives_no_measurement_but_keeps_its_vote():
+    """A 4x4 px mask (a target ~150 m away) casts its class vote, but its track takes no position
+    from it (SlamConfig.min_target_px); a 12x12 px one is placed."""
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    for half, placed in ((2, False), (6, True)):
+        slam = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", body_templates=""))
+        slam.X, slam.t_ns = [np.eye(4)], [0]
+        P = np.array([0.0, 0.0, 30.0])
+        mask = _mask_at(K, P, half=half)
+        depth = np.where(mask, P[2], 0.0).astype(np.float32)
+        slam._masks = {5: mask}
+        pri = SimpleNamespace(detections=[{"id": 5, "class_id": 8}])
+        slam._objects(0, pri, np.where(mask, 5, 0), depth, None)
+        (tr,) = slam.tracker.tracks.values()
+        assert tr.votes[8] == 1
+        assert (tr.hits == 1) == placed and (tr.filter is not None) == placed
