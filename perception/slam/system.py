@@ -146,6 +146,18 @@ class SlamConfig:
     # / 0.024, default 0.024 / 0.024 / 0.025 / 0.026 / 0.029. The translation sigma hardly matters
     # (0.03 to 1 m: air-threat 0.185 to 0.146 m, the others within 1 mm)
     imu_prior_sigma_m: float = 0.05
+    # once the IMU is initialised its prediction of the frame's motion guards the visual fit:
+    # matches it misses by more than imu_gate_px are left out of PnP (moving points the masks
+    # missed), and a visual motion more than imu_max_jump_m from it is refused (0 = off). The
+    # prediction's miss of the final pose, GT / learned priors, 60 frames: at most 0.024 m on the
+    # ground scenarios, 0.087 m on air-threat; convoy with learned priors had one frame 0.52 m off
+    # (a missed truck's points won), which took its ATE from 0.011 to 0.146 m. ATE with learned
+    # priors, no gate / 10 / 5 / 3 px: convoy 0.146 / 0.726 / 0.011 / 0.012 m (the 10 px gate
+    # locked onto the truck after the bad frame; with the jump test too: 0.015 m), default 0.036 /
+    # 0.040 / 0.030 / 0.030, urban 0.011 / 0.011 / 0.009 / 0.011, air-threat 0.122 / 0.118 / 0.119 /
+    # 0.116; GT priors, no gate -> 5 px: convoy 0.007 -> 0.006, air-threat 0.152 -> 0.145
+    imu_gate_px: float = 5.0
+    imu_max_jump_m: float = 0.25
     imu_prior_sigma_deg: float = 0.02
     map_every: int = 5
     map_voxel_m: float = 0.25  # one static map point per voxel of this size
@@ -162,7 +174,15 @@ class SlamConfig:
             raise ValueError(f"backend must be window or none, got {self.backend!r}")
         if self.imu not in ("loose", "tight", "off"):
             raise ValueError(f"imu must be loose, tight or off, got {self.imu!r}")
-        for name in ("target_lag", "reid_frames", "min_hits", "target_gate", "min_target_px"):
+        for name in (
+            "target_lag",
+            "reid_frames",
+            "min_hits",
+            "target_gate",
+            "min_target_px",
+            "imu_gate_px",
+            "imu_max_jump_m",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
         if self.mode == "static":
@@ -202,6 +222,7 @@ class DynamicSLAM:
         self.X: list[np.ndarray] = []  # T_world_cam0 per frame
         self.t_ns: list[int] = []
         self.lost: list[int] = []
+        self.imu_refusals = 0  # visual motions refused by the IMU's prediction (_track)
         self.timing = defaultdict(list)
         self.tracker = Tracker()
         self.rows = RowLog()
@@ -401,12 +422,26 @@ class DynamicSLAM:
             idx, uv, cur_idx = fe.descriptor_matches(sub, feats)
         P = fe.backproject(self.K, sub.uv[idx], sub.depth[idx]) if len(idx) else np.zeros((0, 3))
         guess, prior = self._predict(k)
+        if self.imu_ready and cfg.imu_gate_px > 0 and len(P):
+            # the IMU's prediction places every static point to a pixel or two: a match it misses by
+            # more than the gate is a moving point the masks missed (or a wrong match)
+            near = fe.reprojection_errors(self.K, P, uv, guess) < cfg.imu_gate_px
+            if near.sum() >= max(cfg.min_inliers, 0.3 * len(P)):
+                idx, uv, cur_idx, P = idx[near], uv[near], cur_idx[near], P[near]
         T, inl = fe.pnp(self.K, P, uv, guess, cfg.reproj_px, seed=cfg.seed + k)
         if T is None or inl.sum() < cfg.min_inliers:
             self.lost.append(k)
             return X_prev @ inv_T(guess)
         if prior is not None:
             T = fe.refine_lm(self.K, P[inl], uv[inl], T, prior=prior)
+        if self.imu_ready and cfg.imu_max_jump_m > 0 and (k - 1) not in self.lost:
+            # a visual motion the IMU cannot have made (a moving target's points won the fit) is
+            # refused: the frame counts as lost and the IMU carries it. Never twice running, so
+            # that a wrong prediction cannot lock vision out
+            if float(np.linalg.norm((inv_T(T) @ guess)[:3, 3])) > cfg.imu_max_jump_m:
+                self.lost.append(k)
+                self.imu_refusals += 1
+                return X_prev @ inv_T(guess)
         X = X_prev @ inv_T(T)
         ok = inl & (cur_idx >= 0)  # inlier matches continue their landmark's track
         feats.track[cur_idx[ok]] = sub.track[idx[ok]]
@@ -789,6 +824,7 @@ class DynamicSLAM:
             "lost": result["lost"],
             "imu_initialised": self.imu_ready,
             "imu_window_optimisations": self.imu_windows,
+            "imu_refused_visual_motions": self.imu_refusals,
             "target_reidentifications": self.reids,
             "target_body_fits": self.body_fits,
             "target_measurements_gated": self.gated,

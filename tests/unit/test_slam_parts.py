@@ -212,6 +212,58 @@ def test_imu_initialisation_waits_for_tracked_frames():
     assert ready_at == 6 + SlamConfig().init_frames
 
 
+def _majority_mover_frame(rng, T_true):
+    """Frame k-1's keypoints (static ones, and more of an unmasked target moving 0.8 m sideways)
+    and the dense flow that carries each to frame k."""
+    H, W = 480, 640
+    n_static, n_moving = 120, 200
+    px = rng.choice(H * W, n_static + n_moving, replace=False)
+    uv = np.column_stack([px % W, px // W]).astype(float)
+    uv = np.clip(uv, 40, [W - 41, H - 41])
+    z = np.concatenate([rng.uniform(8, 40, n_static), rng.uniform(10, 15, n_moving)])
+    P = fe.backproject(K, uv, z)
+    P_moved = P.copy()
+    P_moved[n_static:, 0] += 0.8
+    X = P_moved @ T_true[:3, :3].T + T_true[:3, 3]
+    uv1 = np.column_stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]])
+    flow = np.zeros((H, W, 2), np.float32)
+    ij = uv.astype(int)
+    flow[ij[:, 1], ij[:, 0]] = uv1 - uv
+    n = len(uv)
+    feats = fe.Features(uv, np.zeros((n, 32), np.uint8), z, np.zeros(n, np.int64), np.arange(n))
+    return feats, flow
+
+
+@pytest.mark.parametrize("gate_px, jump_m", [(5.0, 0.25), (0.0, 0.25), (0.0, 0.0)])
+def test_the_imu_prediction_keeps_an_unmasked_moving_majority_out_of_the_pose(gate_px, jump_m):
+    """Most matched points belong to a target the masks missed. The IMU's prediction (here the
+    true motion) gates them out of PnP; without the gate the jump test refuses the wrong motion
+    (the frame counts as lost, the IMU carries it); with neither, the target's motion wins."""
+    from types import SimpleNamespace
+
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    rng = np.random.default_rng(4)
+    T_true = make_T(so3_exp([0.002, -0.01, 0.001]), [0.05, 0.0, 0.7])  # camera k-1 -> k
+    feats, flow = _majority_mover_frame(rng, T_true)
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", imu_gate_px=gate_px, imu_max_jump_m=jump_m)
+    slam = DynamicSLAM(meta, cfg)
+    slam.X, slam.imu_ready = [np.eye(4)], True
+    info = np.diag([1 / 0.05**2] * 3 + [1 / np.radians(0.02) ** 2] * 3)
+    slam._predict = lambda k: (T_true, (T_true, info))
+    empty = fe.Features(
+        np.zeros((0, 2)), np.zeros((0, 32), np.uint8), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, int)
+    )
+    X = slam._track(1, {"feats": feats, "flow": flow}, empty)
+    err = np.linalg.norm((X @ T_true)[:3, 3])  # X = T_true^-1 when right
+    if gate_px > 0 or jump_m > 0:
+        assert err < 0.01
+        assert slam.lost == ([] if gate_px > 0 else [1])
+    else:
+        assert err > 0.3 and slam.lost == []
+
+
 def test_gyro_predicts_the_rotation_before_the_imu_is_initialised():
     """Before gravity and velocity are known, the prior on the frame-to-frame motion is the gyro's
     rotation (through the camera mount), with no say on the translation."""
