@@ -15,7 +15,27 @@ import platform
 from pathlib import Path
 
 
-def card(run: Path, scores: Path, weights: Path, data: Path | None = None) -> str:
+def _dataset_command(data: Path | None, fallback: str) -> str:
+    """The `bfm dataset` command that made ``data`` (from its dataset.json), or ``fallback``."""
+    if data is None or not (data / "dataset.json").exists():
+        return fallback
+    d = json.loads((data / "dataset.json").read_text())
+    n = {k: len(v) for k, v in d["splits"].items()}
+    total = sum(n.values())
+    cmd = f"bfm dataset --scenarios {' '.join(d.get('scenarios', {})) or 'train'} --sequences {total}"
+    if total and (n.get("val"), n.get("test")) != (max(1, round(0.1 * total)),) * 2:  # not the defaults
+        cmd += f" --val {n.get('val', 0) / total:g} --test {n.get('test', 0) / total:g}"
+    return cmd + f" --out {data}"
+
+
+def _earlier(previous: Path) -> list[str]:
+    """The training bullets (command, data, steps, wall time) of the card of the weights a run
+    started from (``--init``), so that the lineage stays whole."""
+    keep = ("- Command:", "- Data:", "- Steps:", "- Wall time")
+    return [x for x in previous.read_text().splitlines() if x.startswith(keep)]
+
+
+def card(run: Path, scores: Path, weights: Path, data: Path | None = None, previous: Path | None = None) -> str:
     cfg = json.loads((run / "config.json").read_text())
     log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines() if x.strip()]
     val = [json.loads(x) for x in (run / "val.jsonl").read_text().splitlines()] if (run / "val.jsonl").exists() else []
@@ -37,12 +57,14 @@ def card(run: Path, scores: Path, weights: Path, data: Path | None = None) -> st
         seeds = "; ".join(
             f"{k}: {len(v)} sequences, seeds {v[0]['seed']}-{v[-1]['seed']}" for k, v in d["splits"].items()
         )
+    init = cfg.get("init") or ""
+    extra = f" --lr {cfg['lr']:g}" + (f" --init {init}" if init else "")
     L = [
         f"# {weights.name}: Mask R-CNN, preset {cfg['preset']}, trained from scratch on generated data",
         "",
-        f"- Command: `bfm dataset --scenarios train --sequences 200 --out runs/data/train-v1` then "
-        f"`bfm train-seg --data runs/data/train-v1 --preset {cfg['preset']} --out {run} --steps {cfg['steps']} "
-        f"--batch {cfg['batch']}` (resumed several times with `--resume`; the last `--steps` is what counts)",
+        f"- Command: `{_dataset_command(data, 'bfm dataset --scenarios train --sequences 200 --out ' + cfg['data'])}` "
+        f"then `bfm train-seg --data {cfg['data']} --preset {cfg['preset']} --out {run} --steps {cfg['steps']} "
+        f"--batch {cfg['batch']}{extra}` (with `--resume` after any interruption; the last `--steps` is what counts)",
         f"- Data: {seeds or cfg['data']} (scenario `train`: random units of Table 1, the four sampling strategies)",
         f"- Steps: {steps} of batch {cfg['batch']} ({steps * cfg['batch']} images seen), AdamW lr {cfg['lr']}, "
         f"warm-up {cfg['warmup']}, cosine decay"
@@ -52,6 +74,11 @@ def card(run: Path, scores: Path, weights: Path, data: Path | None = None) -> st
         f"{__import__('os').cpu_count()} CPU cores, no GPU (shared with other work)",
         "- Weights: fp16 state dict with the preset (`perception.segmentation.infer.load_weights`)",
         "",
+        *(
+            [f"Started from `{init}` (`--init`, a fresh optimiser), which was trained so:", "", *_earlier(previous), ""]
+            if init and previous is not None and previous.exists()
+            else []
+        ),
         "## Test split (held-out seeds), `python -m eval.priors_bench`",
         "",
         "| metric | this model | paper | target |",
@@ -93,9 +120,10 @@ def main(argv=None) -> int:
     ap.add_argument("--weights", type=Path, default=Path("assets/models/seg-cpu-small.pt"))
     ap.add_argument("--data", type=Path, default=Path("runs/data/train-v1"))
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--previous", type=Path, help="card of the weights the run started from (--init)")
     a = ap.parse_args(argv)
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(card(a.run, a.scores, a.weights, a.data))
+    a.out.write_text(card(a.run, a.scores, a.weights, a.data, a.previous))
     print(f"wrote {a.out}")
     return 0
 

@@ -1,7 +1,7 @@
 """Stereo depth by semi-global matching (OpenCV StereoSGBM) on the rectified pair.
 
 depth = fx * baseline / disparity (planar z, metres); 0 where there is no valid disparity. The
-default parameters were tuned on generated sequences (`python -m perception.stereo.tune SEQ`,
+default parameters were tuned on generated sequences (`python -m eval.tune_priors SEQ...`,
 numbers in the README), not guessed.
 """
 
