@@ -139,12 +139,12 @@ class SlamConfig:
     body_templates: str = str(DEFAULT_TEMPLATES)
     body_yaws: int = 12  # headings screened while a target's heading is unknown
     # the IMU's prior on each frame-to-frame motion (loose mode). The rotation sigma is about what
-    # the gyro's noise and an uncorrected 2e-3 rad/s bias leave over a 0.1 s interval (0.012 deg),
-    # with margin; 0.3 deg left the far-range UAV's rotation to its vision. ATE, GT priors, 60
-    # frames, sigma 0.3 / 0.05 / 0.02 / 0.015 / 0.01 deg: air-threat 0.688 / 0.224 / 0.152 / 0.148
-    # / 0.145 m, convoy 0.010 / 0.009 / 0.007 / 0.005 / 0.004, urban 0.034 / 0.032 / 0.029 / 0.027
-    # / 0.024, default 0.024 / 0.024 / 0.025 / 0.026 / 0.029. The translation sigma hardly matters
-    # (0.03 to 1 m: air-threat 0.185 to 0.146 m, the others within 1 mm)
+    # the gyro's noise and an uncorrected 2e-3 rad/s bias leave over a 0.1 s interval (0.012 deg);
+    # 0.3 deg left the far-range UAV's rotation to its vision. ATE, GT priors, 60 frames, sigma
+    # 0.3 / 0.02 / 0.015 / 0.01 deg: air-threat 0.665 / 0.145 / 0.141 / 0.138 m, convoy 0.010 /
+    # 0.006 / 0.005 / 0.004, urban 0.033 / 0.028 / 0.026 / 0.024, default 0.023 / 0.025 / 0.027 /
+    # 0.027 (its target RMSE 0.32 / 0.33 / 0.33 / 0.43 m). The translation sigma hardly matters
+    # (0.03 to 1 m, measured before the IMU gate: air-threat 0.185 to 0.146 m, the others within 1 mm)
     imu_prior_sigma_m: float = 0.05
     # once the IMU is initialised its prediction of the frame's motion guards the visual fit:
     # matches it misses by more than imu_gate_px are left out of PnP (moving points the masks
@@ -158,7 +158,7 @@ class SlamConfig:
     # 0.116; GT priors, no gate -> 5 px: convoy 0.007 -> 0.006, air-threat 0.152 -> 0.145
     imu_gate_px: float = 5.0
     imu_max_jump_m: float = 0.25
-    imu_prior_sigma_deg: float = 0.02
+    imu_prior_sigma_deg: float = 0.015
     map_every: int = 5
     map_voxel_m: float = 0.25  # one static map point per voxel of this size
     # GTSAM sliding window: measured it helps far-range views (air-threat ATE 0.69 -> 0.42 m, 0.18 m
