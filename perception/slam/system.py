@@ -64,6 +64,13 @@ from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
 from sim.geometry import inv_T, make_T, so3_exp
 
+# a re-identification moves a lost track at most this far from its filter's prediction: after
+# seconds of coasting the filter's covariance lets a same-class neighbour tens of metres away
+# through the chi-square gate. Target RMSE with learned priors (the shipped 5200-step model), no
+# cap / 10 / 5 m: urban 6.77 / 0.83 / 0.82 m (one track had jumped 70 m to another truck),
+# convoy 2.28 / 1.57 / 1.15 m, default 1.48 / 1.48 / 0.99 m, air-threat 2.57 / 2.25 / 2.25 m; GT
+# priors unchanged but for air-threat's IDF1 (0.77 -> 0.72 with 5 m; RMSE 2.86 -> 2.87 m)
+REID_MAX_M = 5.0
 BODY_MAX_SHIFT_M = 3.0  # a body fit farther than this from the centroid estimate is not trusted
 # the filter's noise of a body-fit centre across the viewing ray (m). Per frame the fit errs by
 # ~0.2-0.3 m across the ray, but the errors are correlated over frames; target RMSE (GT priors)
@@ -783,7 +790,7 @@ class DynamicSLAM:
                 S = P[:3, :3] + np.eye(3) * sigma**2
                 y = c - x[:3]
                 d2 = float(y @ np.linalg.solve(S, y))
-                if d2 < 16.3:  # chi-square, 3 dof, 99.9 %
+                if d2 < 16.3 and np.linalg.norm(y) < REID_MAX_M:  # chi-square, 3 dof, 99.9 %
                     cost[a, b] = d2
         if not np.isfinite(cost).any():
             return

@@ -151,6 +151,19 @@ def test_a_target_lost_behind_cover_gets_its_track_back():
     assert len(slam.tracker.tracks) == 2 and slam.reids == 1
 
 
+def test_reidentification_refuses_a_neighbour_an_uncertain_filter_would_let_through():
+    """A track that coasted long enough to be uncertain by tens of metres still gives way to the
+    distance cap (REID_MAX_M): a same-class target 8 m from its prediction is a new one."""
+    slam = _slam()
+    tr = _lost_track(slam, 1, 8, [2.0, 0.0, 30.0], [0.0, 0.0, 0.0], last_frame=0, t=0.0)
+    tr.filter.P = np.eye(6) * 400.0  # 20 m of position sigma: the chi-square gate alone passes 8 m
+    depth = np.full((240, 320), 30.0, np.float32)
+    masks = {5: _mask_at(slam.K, np.array([10.0, 0.0, 30.0]))}
+    assoc = slam.tracker.associate(12, masks, None)
+    slam._reidentify(12, 1.2, assoc, masks, {5: 8}, depth)
+    assert assoc[5].id != 1 and slam.reids == 0
+
+
 def test_reidentification_refuses_the_wrong_class_and_far_targets():
     for cls, P_seen in ((6, [8.0, 0.0, 30.0]), (8, [20.0, 0.0, 30.0])):
         slam = _slam()
