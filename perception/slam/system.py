@@ -153,6 +153,7 @@ class SlamConfig:
     # 0.027 (its target RMSE 0.32 / 0.33 / 0.33 / 0.43 m). The translation sigma hardly matters
     # (0.03 to 1 m, measured before the IMU gate: air-threat 0.185 to 0.146 m, the others within 1 mm)
     imu_prior_sigma_m: float = 0.05
+    imu_prior_sigma_deg: float = 0.015
     # once the IMU is initialised its prediction of the frame's motion guards the visual fit:
     # matches it misses by more than imu_gate_px are left out of PnP (moving points the masks
     # missed), and a visual motion more than imu_max_jump_m from it is refused (0 = off). The
@@ -165,7 +166,6 @@ class SlamConfig:
     # 0.116; GT priors, no gate -> 5 px: convoy 0.007 -> 0.006, air-threat 0.152 -> 0.145
     imu_gate_px: float = 5.0
     imu_max_jump_m: float = 0.25
-    imu_prior_sigma_deg: float = 0.015
     map_every: int = 5
     map_voxel_m: float = 0.25  # one static map point per voxel of this size
     # GTSAM sliding window: measured it helps far-range views (air-threat ATE 0.69 -> 0.42 m, 0.18 m
