@@ -79,9 +79,10 @@ class ImuStream:
         ``params`` are combined_params). The samples are instantaneous rates: between two of them
         the rate is taken as linear, and each piece integrates the value at its middle (second
         order; past the last sample it holds). Holding each sample until the next instead (first
-        order) errs where the rate changes: the gyro's frame-to-frame rotation against the ground
-        truth on `default` (a 130 deg/s turn; true bias removed), worst frame 0.10 -> 0.013 deg,
-        median 0.013 -> 0.005 deg."""
+        order) errs where the rate changes: over a 0.1 s frame of a yaw rate ramping at 20 rad/s^2
+        by 5e-3 rad, against 1e-6 rad (tests/unit/test_slam_parts.py). On `default`'s 130 deg/s
+        turn the gyro's worst frame against the ground truth went 0.10 -> 0.013 deg (true bias
+        removed; measured with a throwaway script, not in the repo)."""
         import gtsam
 
         bias = bias or gtsam.imuBias.ConstantBias()

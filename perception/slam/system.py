@@ -157,13 +157,14 @@ class SlamConfig:
     # once the IMU is initialised its prediction of the frame's motion guards the visual fit:
     # matches it misses by more than imu_gate_px are left out of PnP (moving points the masks
     # missed), and a visual motion more than imu_max_jump_m from it is refused (0 = off). The
-    # prediction's miss of the final pose, GT / learned priors, 60 frames: at most 0.024 m on the
-    # ground scenarios, 0.087 m on air-threat; convoy with learned priors had one frame 0.52 m off
-    # (a missed truck's points won), which took its ATE from 0.011 to 0.146 m. ATE with learned
-    # priors, no gate / 10 / 5 / 3 px: convoy 0.146 / 0.726 / 0.011 / 0.012 m (the 10 px gate
-    # locked onto the truck after the bad frame; with the jump test too: 0.015 m), default 0.036 /
-    # 0.040 / 0.030 / 0.030, urban 0.011 / 0.011 / 0.009 / 0.011, air-threat 0.122 / 0.118 / 0.119 /
-    # 0.116; GT priors, no gate -> 5 px: convoy 0.007 -> 0.006, air-threat 0.152 -> 0.145
+    # prediction's miss of the final pose, GT / learned priors, 60 frames (logged by a throwaway
+    # script): at most 0.024 m on the ground scenarios, 0.087 m on air-threat; convoy with learned
+    # priors had one frame 0.52 m off (a missed truck's points won), which took its ATE from 0.011
+    # to 0.146 m. ATE with learned priors, no gate / 10 / 5 / 3 px: convoy 0.146 / 0.726 / 0.011 /
+    # 0.012 m (the 10 px gate locked onto the truck after the bad frame; with the jump test too:
+    # 0.015 m), default 0.036 / 0.040 / 0.030 / 0.030, urban 0.011 / 0.011 / 0.009 / 0.011,
+    # air-threat 0.122 / 0.118 / 0.119 / 0.116; GT priors, no gate -> 5 px: convoy 0.007 -> 0.006,
+    # air-threat 0.152 -> 0.145 (both with the earlier 0.02 deg rotation sigma)
     imu_gate_px: float = 5.0
     imu_max_jump_m: float = 0.25
     map_every: int = 5
