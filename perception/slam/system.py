@@ -62,7 +62,7 @@ from perception.slam.shapes import DEFAULT_OFFSETS, corrected_centre, load_offse
 from perception.stereo.refine import bbox, refine_mask_depth
 from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
-from sim.geometry import inv_T, make_T, so3_exp
+from sim.geometry import inv_T, make_T
 
 # a re-identification moves a lost track at most this far from its filter's prediction: after
 # seconds of coasting the filter's covariance lets a same-class neighbour tens of metres away
@@ -507,10 +507,7 @@ class DynamicSLAM:
         n = float(np.linalg.norm(f))
         if not 0.5 * 9.81 < n < 1.5 * 9.81:
             return np.eye(4)
-        up = f / n
-        axis = np.cross(up, [0.0, 0.0, 1.0])
-        ang = float(np.arctan2(np.linalg.norm(axis), up[2]))
-        R_wb = so3_exp(axis / max(np.linalg.norm(axis), 1e-12) * ang) if ang > 1e-9 else np.eye(3)
+        R_wb = gravity_alignment(-f)[:3, :3]  # at rest the specific force is -gravity
         return make_T(R_wb @ self.meta.T_body_cam0[:3, :3], np.zeros(3))
 
     def _predict(self, k: int):
