@@ -37,6 +37,9 @@ VARIANTS = {
     "no IMU": ("gt", {"imu": "off"}),
     "no flow": ("gt", {"use_flow": False}),
     "no masks": ("gt", {"use_masks": False}),
+    "no mask margin": ("gt", {"mask_margin_px": 0}),
+    "no sub-pixel table": ("gt", {"stereo_subpixel": False}),
+    "no LK refinement (learned priors)": ("learned", {"klt_refine": False}),
 }
 
 
@@ -51,10 +54,13 @@ def content_hash(cfg, seed: int) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
-def sequence_for(name: str, frames: int | None, cache: Path, progress: bool) -> tuple[Path, bool]:
+def sequence_for(
+    name: str, frames: int | None, cache: Path, progress: bool, seed: int | None = None
+) -> tuple[Path, bool]:
     from sim.generate import generate
 
-    cfg = config.load(name, {"frames": frames} if frames else None)
+    over = {**({"frames": frames} if frames else {}), **({"seed": seed} if seed is not None else {})}
+    cfg = config.load(name, over or None)
     path = cache / f"{cfg.name}-s{cfg.seed}-{content_hash(cfg, cfg.seed)}"
     try:
         fmt.Sequence(path)
@@ -77,8 +83,12 @@ def run_bench(
     variants: list[str] | None = None,
     vocabulary: str | Path | None = None,
     orbslam3: bool = True,
+    seeds: list[int] | None = None,
+    orbslam3_runs: int = 3,
 ) -> dict:
-    """The benchmark; ``vocabulary`` defaults to ../shared/orb_vocabulary (for the ORB-SLAM3 row)."""
+    """The benchmark; ``vocabulary`` defaults to ../shared/orb_vocabulary (for the ORB-SLAM3 row).
+    ``seeds``: each scenario once per seed (reported as NAME-sSEED, with medians over the seeds),
+    instead of once with the scenario's own seed."""
     from eval import report
     from perception.priors import DEFAULT_SEG_WEIGHTS, compute_priors
     from perception.slam.system import SlamConfig, run_slam
@@ -90,11 +100,14 @@ def run_bench(
     chosen = variants or list(VARIANTS)
     res: dict = {"scenarios": {}, "paper": PAPER, "seg_weights": str(weights) if weights else None}
     t_start = time.perf_counter()
-    for name in scenarios:
-        seq_dir, reused = sequence_for(name, frames, cache, progress)
+    unknown = [v for v in chosen if v not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
+    for name, seed in [(n, sd) for n in scenarios for sd in (seeds or [None])]:
+        seq_dir, reused = sequence_for(name, frames, cache, progress, seed)
         seq = fmt.Sequence(seq_dir)
-        entry: dict = {"sequence": str(seq_dir), "reused": reused, "frames": seq.n, "runs": {}}
-        if weights is not None:
+        entry: dict = {"scenario": name, "sequence": str(seq_dir), "reused": reused, "frames": seq.n, "runs": {}}
+        if weights is not None and any(VARIANTS[v][0] == "learned" for v in chosen):
             pr = compute_priors(seq_dir, "learned", weights, overwrite=True, progress=progress)
             entry["priors"] = evaluate(seq_dir, priors="learned")
             entry["priors"]["timing_ms_per_frame"] = pr["timing_ms_per_frame"]
@@ -122,7 +135,8 @@ def run_bench(
             if v in ("full (GT priors)", "full (learned priors)", "static baseline"):
                 runs_for_plot[v] = (fmt.Run(rd), np.array(e["T_gt_est"]), np.array(e["T_gt_est_targets"]))
         if orbslam3:
-            entry["runs"]["ORB-SLAM3 stereo"] = _orbslam3(seq_dir, out / "runs" / seq_dir.name / "orbslam3", vocabulary)
+            rd = out / "runs" / seq_dir.name / "orbslam3"
+            entry["runs"]["ORB-SLAM3 stereo"] = _orbslam3(seq_dir, rd, vocabulary, orbslam3_runs)
         stem = seq_dir.name
         if runs_for_plot:
             report.trajectory_plot(seq, {k: v[:2] for k, v in runs_for_plot.items()}, out / f"trajectory_{stem}.png")
@@ -138,31 +152,40 @@ def run_bench(
 
         sheet, video = preview(seq_dir)
         entry["preview"] = [str(sheet), str(video)]
-        res["scenarios"][name] = entry
+        res["scenarios"][name if seed is None else f"{name}-s{seed}"] = entry
     res["seconds"] = time.perf_counter() - t_start
     (out / "report.json").write_text(fmt.dumps_json(res))
     (out / "report.md").write_text(markdown(res))
     return res
 
 
-def _orbslam3(seq_dir: Path, rd: Path, vocabulary: Path | None) -> dict:
+def _orbslam3(seq_dir: Path, rd: Path, vocabulary: Path | None, repeats: int = 3) -> dict:
+    """ORB-SLAM3 stereo ``repeats`` times (it is multi-threaded and not deterministic: on urban one
+    run tracks to 0.02 m and the next loses the map at 7 m); the row is the run of median ATE,
+    with every run's ATE beside it."""
     from eval.baselines import orbslam3
 
     if not orbslam3.available():
         return {"skipped": orbslam3.INSTALL_HINT}
     if vocabulary is None or not Path(vocabulary).exists():
         return {"skipped": f"no ORB vocabulary ({vocabulary}); pass --vocabulary"}
-    try:
-        orbslam3.run(seq_dir, rd, vocabulary)
-    except (RuntimeError, OSError) as e:
-        return {"skipped": f"ORB-SLAM3 failed: {e}"}
-    e = evaluate(seq_dir, rd)
+    runs = []
+    for i in range(max(1, repeats)):
+        d = rd if i == 0 else rd.with_name(f"{rd.name}_{i + 1}")
+        try:
+            orbslam3.run(seq_dir, d, vocabulary)
+        except (RuntimeError, OSError) as e:
+            return {"skipped": f"ORB-SLAM3 failed: {e}"}
+        runs.append((d, evaluate(seq_dir, d)))
+    ates = [e["agent"]["ate_rmse_m"] for _, e in runs]
+    d, e = runs[int(np.argsort(ates)[(len(ates) - 1) // 2])]
     return {
-        "run": str(rd),
+        "run": str(d),
         "agent": _clean(e["agent"]),
         "targets": _clean(e["targets"]),
         "timing": e["timing"],
         "T_gt_est": e["T_gt_est"],
+        "ate_runs_m": ates,
     }
 
 
@@ -223,13 +246,15 @@ def markdown(res: dict) -> str:
             f"| - | - | {p['class_accuracy']} | {p['miou']} | {p['map']} |"
         )
         full, static = runs.get("full (GT priors)", {}), runs.get("static baseline", {})
+        orb = runs.get("ORB-SLAM3 stereo", {})
         if "agent" in full and "agent" in static and static["agent"]["ate_rmse_m"]:
             gain = 1 - full["agent"]["ate_rmse_m"] / static["agent"]["ate_rmse_m"]
-            L += [
-                "",
-                f"ATE of the full system is {100 * gain:.1f} % lower than the static baseline "
-                f"(paper: 44.2 % lower than ORB-SLAM2).",
-            ]
+            line = f"ATE of the full system is {100 * gain:.1f} % lower than the static baseline"
+            if "agent" in orb and orb["agent"]["ate_rmse_m"]:
+                g3 = 1 - full["agent"]["ate_rmse_m"] / orb["agent"]["ate_rmse_m"]
+                each = ", ".join(f"{x:.3f}" for x in orb.get("ate_runs_m", []))
+                line += f" and {100 * g3:.1f} % lower than ORB-SLAM3 (its median run; all runs: {each} m)"
+            L += ["", line + " (paper: 44.2 % lower than ORB-SLAM2)."]
         L += [
             "",
             "Ablations (GT priors):",
@@ -262,8 +287,42 @@ def markdown(res: dict) -> str:
         if e.get("priors"):
             L.append(f"![IoU curve](iou_curve_{stem}.png)")
         L.append("")
+    L += seed_summary(res)
     L.append(f"Total time {res['seconds']:.0f} s.")
     return "\n".join(L) + "\n"
+
+
+def seed_summary(res: dict) -> list[str]:
+    """Markdown lines: per scenario run with several seeds, the median (min-max) over them of the
+    ATE and target RMSE of the main rows; nothing when every scenario ran once."""
+    groups: dict[str, list[dict]] = {}
+    for e in res["scenarios"].values():
+        groups.setdefault(e.get("scenario", ""), []).append(e)
+    if all(len(g) < 2 for g in groups.values()):
+        return []
+    L = [
+        "## Over seeds",
+        "",
+        "Median (min-max) over the seeds of each scenario.",
+        "",
+        "| scenario | seeds | system | ATE RMSE (m) | target RMSE (m) | frames lost |",
+        "|---|---|---|---|---|---|",
+    ]
+
+    def span(xs):
+        xs = [x for x in xs if x is not None]
+        return f"{np.median(xs):.3f} ({min(xs):.3f}-{max(xs):.3f})" if xs else "-"
+
+    for name, es in groups.items():
+        for v in ("full (GT priors)", "full (learned priors)", "static baseline", "ORB-SLAM3 stereo"):
+            rs = [e["runs"][v] for e in es if "agent" in e["runs"].get(v, {})]
+            if not rs:
+                continue
+            ate = span([r["agent"]["ate_rmse_m"] for r in rs])
+            tgt = span([r["targets"].get("rmse_m") for r in rs])
+            lost = sum(r["agent"]["frames_lost"] or 0 for r in rs)
+            L.append(f"| {name} | {len(rs)} | {v} | {ate} | {tgt} | {lost} |")
+    return L + [""]
 
 
 def summary_json(res: dict) -> dict:

@@ -145,7 +145,7 @@ class PriorsComputer:
             "segmentation": self.segmenter.info if self.segmenter else None,
             "flow": self.flow_name,
             "flow_derotated_by_gyro": self.flow_name == "dis",
-            "stereo": self.stereo.params.to_dict(),
+            "stereo": self.stereo.settings(),
         }
 
     def frame(

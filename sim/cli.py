@@ -200,6 +200,9 @@ def cmd_slam(a: argparse.Namespace) -> int:
         target_lag=a.target_lag,
         reid_frames=a.reid_frames,
         min_target_px=a.min_target_px,
+        mask_margin_px=a.mask_margin,
+        stereo_subpixel=not a.no_subpixel,
+        klt_refine=not a.no_klt,
         **({"body_templates": ""} if a.no_body_fit else {}),
     )
     r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite, feed=a.feed)
@@ -222,6 +225,10 @@ def cmd_bench(a: argparse.Namespace) -> int:
         a.cache,
         progress=not a.quiet,
         vocabulary=a.vocabulary or DEFAULT_VOCABULARY,
+        variants=a.variants,
+        orbslam3=a.orbslam3_runs > 0,
+        seeds=a.seeds,
+        orbslam3_runs=a.orbslam3_runs,
     )
     for name, s in summary_json(r).items():
         print(f"{name}: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in s.items()))
@@ -388,6 +395,15 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument(
         "--min-target-px", type=int, default=30, metavar="N", help="smallest mask that gives a target a position"
     )
+    sl.add_argument(
+        "--mask-margin", type=int, default=4, metavar="PX", help="keypoints this near a mask are not background"
+    )
+    sl.add_argument(
+        "--no-subpixel", action="store_true", help="ablation: SGM's own disparities, not the learned sub-pixel table"
+    )
+    sl.add_argument(
+        "--no-klt", action="store_true", help="ablation: flow-guided matches where the flow puts them, no LK refinement"
+    )
     sl.add_argument("--feed", metavar="HOST:PORT", help="publish a JSON line per frame to local subscribers")
     sl.add_argument("--overwrite", action="store_true")
     sl.add_argument("--quiet", action="store_true")
@@ -398,6 +414,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--frames", type=int, help="frames per scenario (overrides the presets)")
     b.add_argument("--seg-weights", help="segmentation weights (default: the shipped model, when present)")
     b.add_argument("--cache", default="runs/cache", help="where generated sequences are kept and reused")
+    b.add_argument("--seeds", type=int, nargs="+", help="run each scenario once per seed (medians over them)")
+    b.add_argument(
+        "--variants", nargs="+", metavar="NAME", help="SLAM rows to run (default all; names as in the report)"
+    )
+    b.add_argument("--orbslam3-runs", type=int, default=3, metavar="N", help="ORB-SLAM3 repeats (0 = none)")
     b.add_argument("--vocabulary", help="ORB vocabulary for the ORB-SLAM3 row (default: ../shared/orb_vocabulary)")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(fn=cmd_bench)

@@ -14,6 +14,8 @@ import numpy as np
 
 from sim.geometry import make_T, so3_exp, so3_log
 
+BORDER = -1  # the tag of a keypoint next to a mask (extract's margin_px): neither background nor target
+
 
 @dataclass
 class Features:
@@ -25,9 +27,13 @@ class Features:
     depth: np.ndarray
     tag: np.ndarray
     track: np.ndarray | None = None  # landmark id of each keypoint (the back end's point tracks)
+    gray: np.ndarray | None = None  # the image they came from (uint8), for klt_refine
 
 
-def extract(left_rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray | None, orb) -> Features:
+def extract(left_rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray | None, orb, margin_px: int = 0) -> Features:
+    """ORB keypoints of the left image with their stereo depth and instance tag. With
+    ``margin_px``, background keypoints that near a mask get tag -1 (BORDER): their corner may be
+    the target's silhouette, which moves with it."""
     gray = cv2.cvtColor(left_rgb, cv2.COLOR_RGB2GRAY)
     kps, desc = orb.detectAndCompute(gray, None)
     if desc is None or not kps:
@@ -36,7 +42,11 @@ def extract(left_rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray | None
     ij = np.clip(np.rint(uv).astype(int), 0, [gray.shape[1] - 1, gray.shape[0] - 1])
     d = depth_m[ij[:, 1], ij[:, 0]].astype(np.float64)
     tag = labels[ij[:, 1], ij[:, 0]].astype(np.int64) if labels is not None else np.zeros(len(uv), np.int64)
-    return Features(uv, desc, d, tag)
+    if labels is not None and margin_px > 0:
+        k = 2 * margin_px + 1
+        near = cv2.dilate((labels > 0).astype(np.uint8), np.ones((k, k), np.uint8))
+        tag[(tag == 0) & (near[ij[:, 1], ij[:, 0]] > 0)] = BORDER
+    return Features(uv, desc, d, tag, gray=gray)
 
 
 def backproject(K: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -85,6 +95,36 @@ def flow_matches(prev: Features, cur: Features, flow: np.ndarray, radius: float 
                 snapped[n] = True
                 cur_idx[n] = c[b]
     return idx, uv, cur_idx
+
+
+def klt_refine(
+    prev_gray: np.ndarray, cur_gray: np.ndarray, uv0: np.ndarray, uv1: np.ndarray, win_px: int = 9, max_px: float = 1.5
+) -> np.ndarray:
+    """uv1 (N, 2), the positions in the current image of the points uv0 of the previous one,
+    moved to where Lucas-Kanade on a win_px window (one level, started at uv1) puts them. A dense
+    flow is smooth by design and shrinks the motion of a textured point; DIS flow left the
+    trajectory of `default` 0.37 % short. A point whose LK fails or moves more than max_px keeps
+    uv1."""
+    if len(uv0) == 0:
+        return uv1
+    p0 = uv0.astype(np.float32).reshape(-1, 1, 2)
+    p1 = uv1.astype(np.float32).reshape(-1, 1, 2).copy()
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
+    out, st, _ = cv2.calcOpticalFlowPyrLK(
+        prev_gray,
+        cur_gray,
+        p0,
+        p1,
+        winSize=(win_px, win_px),
+        maxLevel=0,
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        criteria=crit,
+    )
+    out = out.reshape(-1, 2).astype(np.float64)
+    ok = (st.ravel() == 1) & np.all(np.isfinite(out), 1) & (np.linalg.norm(out - uv1, axis=1) < max_px)
+    res = uv1.astype(np.float64).copy()
+    res[ok] = out[ok]
+    return res
 
 
 def descriptor_matches(prev: Features, cur: Features, ratio: float = 0.8):

@@ -167,6 +167,35 @@ class SlamConfig:
     # air-threat 0.152 -> 0.145 (both with the earlier 0.02 deg rotation sigma)
     imu_gate_px: float = 5.0
     imu_max_jump_m: float = 0.25
+    # once initialised, the velocity takes this share of each frame's miss of the IMU's predicted
+    # position (divided by the interval); 1 made it follow every visual error, and a 0.05 m error
+    # is 0.5 m/s at 10 Hz. ATE, GT priors, the evaluation set (runs/evalset: 4 seeds of each
+    # benchmark scenario, 60 frames; with the 4 px mask margin), median over seeds, gain 1 / 0.2 /
+    # 0.1 / 0.05: air-threat 0.184 / 0.150 / 0.157 / 0.149 m (worst seed 0.311 / 0.235 / 0.179 /
+    # 0.214), the ground scenarios within 1 mm; without the margin, 1 -> 0.2: air-threat 3.37 -> 0.92 m
+    imu_velocity_gain: float = 0.2
+    # keypoints within this many pixels of an instance mask are neither background nor target: a
+    # corner on a target's silhouette lies just outside its mask and moves with the target. ATE,
+    # GT priors, the evaluation set, median (worst) over seeds, margin 0 / 2 / 4 / 6 px (gain 0.2):
+    # air-threat 0.915 (2.148) / 0.335 (0.578) / 0.150 (0.235) / 0.149 (0.190) m, convoy 0.016
+    # (0.024) / 0.009 (0.016) / 0.009 (0.011) / 0.009 (0.016), default 0.027 / 0.030 / 0.030 /
+    # 0.032, urban 0.025 / 0.026 / 0.026 / 0.025
+    mask_margin_px: int = 4
+    # SGM's disparities corrected by the sub-pixel table learned on training data
+    # (perception/stereo/subpixel.py; off: SGM's own). ATE, the evaluation set, median (worst), off
+    # -> on: default 0.030 (0.039) -> 0.010 (0.013) m, urban 0.026 (0.029) -> 0.012 (0.029),
+    # convoy 0.009 (0.011) -> 0.010 (0.023), air-threat 0.150 (0.235) unchanged (no keypoints
+    # that near)
+    stereo_subpixel: bool = True
+    # each flow-guided match moved to where Lucas-Kanade (9x9 px, one level) puts it, started at the
+    # flow's (or the snapped keypoint's) position (frontend.klt_refine): DIS flow is smooth by
+    # design and left the learned-priors trajectory of the CI gate's `default` 0.37 % short. ATE,
+    # off -> on, learned priors (the shipped model): default 0.055 / 0.040 -> 0.022 / 0.031 m (seeds
+    # 0, 10), urban 0.012 -> 0.009, air-threat 0.083 / 0.212 -> 0.078 / 0.143 (seeds 10, 11), but
+    # convoy 0.006 -> 0.014; GT priors, the evaluation set, median (worst): air-threat 0.150 (0.235)
+    # -> 0.134 (0.175), urban 0.012 (0.029) -> 0.011 (0.014), default 0.011 (0.013) -> 0.011 (0.017),
+    # convoy 0.010 (0.023) -> 0.011 (0.013)
+    klt_refine: bool = True
     map_every: int = 5
     map_voxel_m: float = 0.25  # one static map point per voxel of this size
     # GTSAM sliding window: measured it helps far-range views (air-threat ATE 0.69 -> 0.42 m, 0.18 m
@@ -190,9 +219,12 @@ class SlamConfig:
             "min_target_px",
             "imu_gate_px",
             "imu_max_jump_m",
+            "mask_margin_px",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
+        if not 0 < self.imu_velocity_gain <= 1:
+            raise ValueError(f"imu_velocity_gain must be in (0, 1], got {self.imu_velocity_gain}")
         if self.mode == "static":
             return SlamConfig(**{**asdict(self), "imu": "off", "use_flow": False, "use_masks": False})
         if self.body_yaws < 1:
@@ -224,7 +256,7 @@ class DynamicSLAM:
         self.meta, self.cfg = meta, cfg.resolved()
         self.feed = feed  # perception.feed.FeedServer: one JSON line per frame to subscribers
         self.K = meta.K
-        self.stereo = SGMStereo(self.K[0, 0], meta.baseline_m)
+        self.stereo = SGMStereo(self.K[0, 0], meta.baseline_m, subpixel="default" if self.cfg.stereo_subpixel else None)
         self.orb = cv2.ORB_create(nfeatures=self.cfg.orb_features)
         self.T_cam_body = inv_T(meta.T_body_cam0)
         self.X: list[np.ndarray] = []  # T_world_cam0 per frame
@@ -355,7 +387,7 @@ class DynamicSLAM:
         self._toc("stereo", t)
         labels = pri.instance if (pri is not None and cfg.use_masks) else None
         t = self._tic()
-        feats = fe.extract(left, depth, labels, self.orb)
+        feats = fe.extract(left, depth, labels, self.orb, cfg.mask_margin_px)
         feats.track = np.arange(self.next_landmark, self.next_landmark + len(feats.uv))  # new until matched
         self.next_landmark += len(feats.uv)
         self._toc("features", t)
@@ -426,6 +458,8 @@ class DynamicSLAM:
         sub = fe.Features(p.uv[sel], p.desc[sel], p.depth[sel], p.tag[sel], p.track[sel])
         if cfg.use_flow and prev["flow"] is not None:
             idx, uv, cur_idx = fe.flow_matches(sub, feats, prev["flow"])
+            if cfg.klt_refine and p.gray is not None and feats.gray is not None:
+                uv = fe.klt_refine(p.gray, feats.gray, sub.uv[idx], uv)
         else:
             idx, uv, cur_idx = fe.descriptor_matches(sub, feats)
         P = fe.backproject(self.K, sub.uv[idx], sub.depth[idx]) if len(idx) else np.zeros((0, 3))
@@ -568,7 +602,7 @@ class DynamicSLAM:
         T_wb1 = self.X[-1] @ self.T_cam_body
         T_pred, v_pred = predict(pim, T_wb0, self.v, self.bias)
         dt = (t1 - t0) * 1e-9
-        self.v = v_pred + (T_wb1[:3, 3] - T_pred[:3, 3]) / dt
+        self.v = v_pred + cfg.imu_velocity_gain * (T_wb1[:3, 3] - T_pred[:3, 3]) / dt
 
     def _window_objects(self, k: int, prev: dict | None, feats: fe.Features) -> None:
         """Carry the keypoints of moving targets from k-1 to k by the flow (same track only) and
@@ -823,6 +857,7 @@ class DynamicSLAM:
         timing = {k: float(np.median(v)) for k, v in self.timing.items() if v}
         meta = {
             "config": asdict(self.cfg),
+            "stereo": self.stereo.settings(),
             "mode": self.cfg.mode,
             "frames": result["frames"],
             "frames_lost": len(result["lost"]),

@@ -32,9 +32,13 @@ MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "sgbm3way": cv2.STEREO_SGBM_MODE_SGB
 
 
 class SGMStereo:
-    """Callable: (left rgb uint8 (H, W, 3), right rgb) -> depth float32 (H, W) metres, 0 = none."""
+    """Callable: (left rgb uint8 (H, W, 3), right rgb) -> depth float32 (H, W) metres, 0 = none.
 
-    def __init__(self, fx: float, baseline_m: float, params: SGMParams | None = None):
+    ``subpixel``: the learned sub-pixel correction of the disparities (perception/stereo/subpixel.py):
+    "default" is the shipped table when it was learned for these params (else none), None is none,
+    or a table or the path of one (which must match the params)."""
+
+    def __init__(self, fx: float, baseline_m: float, params: SGMParams | None = None, subpixel="default"):
         p = params or SGMParams()
         if p.num_disparities % 16 or p.num_disparities <= 0:
             raise ValueError(f"num_disparities must be a positive multiple of 16, got {p.num_disparities}")
@@ -54,11 +58,19 @@ class SGMStereo:
             speckleRange=p.speckle_range,
             mode=MODES[p.mode],
         )
+        self.subpixel = _subpixel_table(subpixel, p)
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         gl = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
         gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
-        return self.matcher.compute(gl, gr).astype(np.float32) / 16.0
+        d = self.matcher.compute(gl, gr).astype(np.float32) / 16.0
+        return self.subpixel.apply(d) if self.subpixel is not None else d
+
+    def settings(self) -> dict:
+        """The params and the sub-pixel table in use, for a run's resolved config."""
+        t = self.subpixel
+        table = None if t is None else {"edges_px": list(t.edges), "offsets_px": t.offsets.round(5).tolist()}
+        return {**self.params.to_dict(), "subpixel": table}
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         d = self.disparity(left, right)
@@ -66,3 +78,22 @@ class SGMStereo:
         depth = np.zeros(d.shape, np.float32)
         depth[ok] = self.fx * self.baseline_m / d[ok]
         return depth
+
+
+def _subpixel_table(subpixel, params: SGMParams):
+    from perception.stereo.subpixel import DEFAULT_SUBPIXEL, SubpixelTable, load_table
+
+    if subpixel is None:
+        return None
+    if isinstance(subpixel, str) and subpixel == "default":
+        if not DEFAULT_SUBPIXEL.is_file():
+            return None
+        table = load_table(DEFAULT_SUBPIXEL)
+        return table if table.sgm == params.to_dict() else None
+    table = subpixel if isinstance(subpixel, SubpixelTable) else load_table(subpixel)
+    if table.sgm != params.to_dict():
+        raise ValueError(
+            f"the sub-pixel table was learned for other SGM params ({table.sgm}) than these ({params.to_dict()}); "
+            "relearn it with `python -m perception.stereo.subpixel` or pass subpixel=None"
+        )
+    return table

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -31,3 +33,25 @@ def test_missing_package_is_a_clear_error(monkeypatch, tmp_path):
 def test_missing_vocabulary_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="orb_vocabulary"):
         orbslam3.vocabulary_file(tmp_path / "nope.txt", tmp_path)
+
+
+def test_the_bench_row_is_the_median_of_repeated_runs(monkeypatch, tmp_path):
+    """ORB-SLAM3 is not deterministic: the bench runs it several times and keeps the median run,
+    with every run's ATE."""
+    from eval import bench
+
+    ates = iter([6.99, 0.02, 0.58])
+    done = []
+    monkeypatch.setattr(orbslam3, "available", lambda: True)
+    monkeypatch.setattr(orbslam3, "run", lambda seq, out, voc: done.append(Path(out)))
+    monkeypatch.setattr(
+        bench,
+        "evaluate",
+        lambda seq, run: {"agent": {"ate_rmse_m": next(ates)}, "targets": {}, "timing": {}, "T_gt_est": None},
+    )
+    voc = tmp_path / "voc.txt"
+    voc.write_text("x")
+    r = bench._orbslam3(tmp_path / "seq", tmp_path / "orbslam3", voc, repeats=3)
+    assert r["ate_runs_m"] == [6.99, 0.02, 0.58]
+    assert r["agent"]["ate_rmse_m"] == 0.58 and r["run"] == str(done[2])
+    assert len({str(d) for d in done}) == 3

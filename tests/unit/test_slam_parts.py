@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -210,6 +211,81 @@ def test_imu_initialisation_waits_for_tracked_frames():
         if slam.imu_ready and ready_at is None:
             ready_at = k
     assert ready_at == 6 + SlamConfig().init_frames
+
+
+def test_keypoints_next_to_a_mask_are_neither_background_nor_target():
+    """extract(margin_px): a background keypoint within the margin of a mask (a corner of the
+    target's silhouette, which moves with it) gets the BORDER tag; the rest keep theirs."""
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 1.0)
+    rgb = np.repeat(img.astype(np.uint8)[..., None], 3, 2)
+    labels = np.zeros((240, 320), np.uint16)
+    labels[80:160, 100:220] = 7
+    depth = np.full((240, 320), 10.0, np.float32)
+    orb = cv2.ORB_create(1500)
+    plain = fe.extract(rgb, depth, labels, orb)
+    kept = fe.extract(rgb, depth, labels, orb, margin_px=4)
+    np.testing.assert_array_equal(plain.uv, kept.uv)
+    u, v = plain.uv[:, 0].round(), plain.uv[:, 1].round()
+    dist = np.maximum(np.maximum(100 - u, u - 219), np.maximum(80 - v, v - 159))  # Chebyshev, outside > 0
+    near = (dist > 0) & (dist <= 4)
+    assert near.sum() > 10 and (dist > 4).sum() > 100
+    assert np.all(kept.tag[near] == fe.BORDER)
+    np.testing.assert_array_equal(kept.tag[~near], plain.tag[~near])
+    assert np.all(plain.tag[dist <= 0] == 7)
+
+
+@pytest.mark.parametrize("gain", [1.0, 0.2])
+def test_the_velocity_filters_the_visual_position_noise(gain):
+    """After the initialisation each frame's miss of the IMU's predicted position corrects the
+    velocity by ``imu_velocity_gain`` of it; with a gain of 1 the velocity takes in every visual
+    error (0.03 m at 10 Hz is 0.3 m/s), with 0.2 it stays within a fraction of that."""
+    from types import SimpleNamespace
+
+    import gtsam
+
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    sc = gtsam.ConstantTwistScenario(np.array([0.0, 0.0, 0.1]), np.array([8.0, 0.0, 0.0]))
+    runner = gtsam.ScenarioRunner(sc, preint_params({}), 0.005, gtsam.imuBias.ConstantBias())
+    stream = _scenario_imu(sc, runner, 4.2)
+    imu = {"t_ns": stream.t, **{f"w{c}": stream.w[:, j] for j, c in enumerate("xyz")}}
+    imu.update({f"a{c}": stream.a[:, j] for j, c in enumerate("xyz")})
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    cfg = SlamConfig(class_offsets="", body_templates="", imu_velocity_gain=gain)
+    slam = DynamicSLAM(meta, cfg, imu=imu)
+    rng = np.random.default_rng(5)
+    slam.imu_ready, slam.v = True, sc.velocity_n(0.0)
+    errs = []
+    for k in range(40):
+        t = k * 0.1
+        slam.t_ns.append(int(round(t * 1e9)))
+        X = sc.pose(t).matrix()
+        X[:3, 3] += rng.normal(0, 0.03, 3) if k > 0 else 0.0
+        slam.X.append(X)
+        if k > 0:
+            slam._imu_update(k)
+            errs.append(np.linalg.norm(slam.v - sc.velocity_n(t)))
+    rms = float(np.sqrt(np.mean(np.square(errs[10:]))))
+    assert rms > 0.4 if gain == 1.0 else rms < 0.2, rms
+
+
+def test_klt_refine_takes_a_shrunk_flow_to_the_true_motion():
+    """A smooth dense flow shrinks the motion of textured points; Lucas-Kanade started at the
+    flow's guess finds the true sub-pixel position, and a point it cannot follow keeps the guess."""
+    rng = np.random.default_rng(8)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (260, 340)).astype(np.float32), (0, 0), 1.5)
+    shift = np.array([1.3, -0.7])
+    M = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
+    prev = tex[10:250, 10:330].astype(np.uint8)
+    cur = cv2.warpAffine(tex, M, (340, 260), flags=cv2.INTER_CUBIC)[10:250, 10:330].astype(np.uint8)
+    uv0 = rng.uniform(30, [290, 210], (200, 2))
+    guess = uv0 + 0.7 * shift  # the flow's guess, 30 % short
+    out = fe.klt_refine(prev, cur, uv0, guess)
+    err = np.linalg.norm(out - (uv0 + shift), axis=1)
+    assert np.median(err) < 0.05 and np.median(np.linalg.norm(guess - (uv0 + shift), axis=1)) > 0.4
+    flat = np.full_like(prev, 90)
+    np.testing.assert_array_equal(fe.klt_refine(flat, flat, uv0, guess), guess)  # nothing to follow
 
 
 def _majority_mover_frame(rng, T_true):

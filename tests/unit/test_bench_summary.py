@@ -1,0 +1,37 @@
+"""The benchmark report's summaries (eval/bench.py) on hand-made results."""
+
+import pytest
+
+from eval.bench import run_bench, seed_summary
+
+
+def _entry(name, ate, tgt, lost=0):
+    run = {"agent": {"ate_rmse_m": ate, "frames_lost": lost}, "targets": {"rmse_m": tgt}}
+    return {"scenario": name, "runs": {"full (GT priors)": run, "no IMU": run}}
+
+
+def test_seed_summary_gives_median_and_range_per_scenario():
+    res = {
+        "scenarios": {
+            "urban-s1": _entry("urban", 0.010, 0.5),
+            "urban-s2": _entry("urban", 0.030, 2.0, lost=2),
+            "urban-s3": _entry("urban", 0.020, 0.7),
+            "convoy-s1": _entry("convoy", 0.005, None),
+            "convoy-s2": _entry("convoy", 0.007, 0.4),
+        }
+    }
+    lines = seed_summary(res)
+    urban = next(line for line in lines if line.startswith("| urban |"))
+    assert urban == "| urban | 3 | full (GT priors) | 0.020 (0.010-0.030) | 0.700 (0.500-2.000) | 2 |"
+    convoy = next(line for line in lines if line.startswith("| convoy |"))
+    assert "0.006 (0.005-0.007)" in convoy and "0.400 (0.400-0.400)" in convoy
+    assert not any("no IMU" in line for line in lines)  # the main rows only
+
+
+def test_seed_summary_is_empty_for_single_runs():
+    assert seed_summary({"scenarios": {"default": _entry("default", 0.01, 0.3)}}) == []
+
+
+def test_unknown_variants_are_named(tmp_path):
+    with pytest.raises(ValueError, match="unknown variants.*choose from"):
+        run_bench(["default"], tmp_path / "r", variants=["full"], cache=tmp_path / "c", progress=False)
