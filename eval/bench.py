@@ -294,7 +294,7 @@ def markdown(res: dict) -> str:
 
 def seed_summary(res: dict) -> list[str]:
     """Markdown lines: per scenario run with several seeds, the median (min-max) over them of the
-    ATE and target RMSE of the main rows; nothing when every scenario ran once."""
+    ATE and target RMSE of every row; nothing when every scenario ran once."""
     groups: dict[str, list[dict]] = {}
     for e in res["scenarios"].values():
         groups.setdefault(e.get("scenario", ""), []).append(e)
@@ -314,7 +314,7 @@ def seed_summary(res: dict) -> list[str]:
         return f"{np.median(xs):.3f} ({min(xs):.3f}-{max(xs):.3f})" if xs else "-"
 
     for name, es in groups.items():
-        for v in ("full (GT priors)", "full (learned priors)", "static baseline", "ORB-SLAM3 stereo"):
+        for v in [*VARIANTS, "ORB-SLAM3 stereo"]:
             rs = [e["runs"][v] for e in es if "agent" in e["runs"].get(v, {})]
             if not rs:
                 continue

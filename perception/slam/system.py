@@ -169,8 +169,9 @@ class SlamConfig:
     imu_max_jump_m: float = 0.25
     # once initialised, the velocity takes this share of each frame's miss of the IMU's predicted
     # position (divided by the interval); 1 made it follow every visual error, and a 0.05 m error
-    # is 0.5 m/s at 10 Hz. ATE, GT priors, the evaluation set (runs/evalset: 4 seeds of each
-    # benchmark scenario, 60 frames; with the 4 px mask margin), median over seeds, gain 1 / 0.2 /
+    # is 0.5 m/s at 10 Hz. ATE, GT priors, "the evaluation set": 4 seeds of each benchmark scenario
+    # (its own and 10-12, as `bfm bench --seeds 10 11 12 --frames 60` makes them), 60 frames, with
+    # config overrides by a throwaway script; with the 4 px mask margin, median over seeds, gain 1 / 0.2 /
     # 0.1 / 0.05: air-threat 0.184 / 0.150 / 0.157 / 0.149 m (worst seed 0.311 / 0.235 / 0.179 /
     # 0.214), the ground scenarios within 1 mm; without the margin, 1 -> 0.2: air-threat 3.37 -> 0.92 m
     imu_velocity_gain: float = 0.2

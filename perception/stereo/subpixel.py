@@ -8,7 +8,8 @@ and on the four benchmark scenarios. Near the camera it does not average out: ke
 px (nearer than 7.6 m) came out 0.19-0.29 % too deep on all 16 sequences of the evaluation set
 (4 seeds of each benchmark scenario), and a stereo camera that sees the ground too deep moves too
 far: three quarters of the ATE of `default` was scale (0.027 m; 0.007 m after a similarity
-alignment, measured by a throwaway script).
+alignment). Both measured against the ground truth with throwaway scripts; the ATE with and
+without the table: `bfm bench ... --variants "full (GT priors)" "no sub-pixel table"`.
 
 The correction is a table: for each disparity range and each of the 16 sub-pixel steps, the
 median error at background keypoints of training sequences, added to SGM's disparity. It is

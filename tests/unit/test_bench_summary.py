@@ -25,7 +25,8 @@ def test_seed_summary_gives_median_and_range_per_scenario():
     assert urban == "| urban | 3 | full (GT priors) | 0.020 (0.010-0.030) | 0.700 (0.500-2.000) | 2 |"
     convoy = next(line for line in lines if line.startswith("| convoy |"))
     assert "0.006 (0.005-0.007)" in convoy and "0.400 (0.400-0.400)" in convoy
-    assert not any("no IMU" in line for line in lines)  # the main rows only
+    no_imu = [line for line in lines if "| no IMU |" in line]
+    assert len(no_imu) == 2 and lines.index(no_imu[0]) > lines.index(urban)  # every row, in the report's order
 
 
 def test_seed_summary_is_empty_for_single_runs():
