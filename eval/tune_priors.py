@@ -63,7 +63,7 @@ def tune(seqs: list[fmt.Sequence], step: int = 4) -> dict:
     for name, p in stereo_candidates().items():
         score, ms = DepthScore(max_m=200.0), []
         for s in seqs:
-            st = SGMStereo(s.meta.K[0, 0], s.meta.baseline_m, p)
+            st = SGMStereo(s.meta.K[0, 0], s.meta.baseline_m, p, subpixel=None)  # raw SGM, like for like
             for i in range(0, s.n, step):
                 left, right = s.rgb(i, 0), s.rgb(i, 1)
                 t = time.perf_counter()

@@ -103,8 +103,8 @@ def klt_refine(
     """uv1 (N, 2), the positions in the current image of the points uv0 of the previous one,
     moved to where Lucas-Kanade on a win_px window (one level, started at uv1) puts them. A dense
     flow is smooth by design and shrinks the motion of a textured point; DIS flow left the
-    trajectory of `default` 0.37 % short. A point whose LK fails or moves more than max_px keeps
-    uv1."""
+    trajectory of the CI gate's `default` (30 frames) 0.37 % short. A point whose LK fails or
+    moves more than max_px keeps uv1."""
     if len(uv0) == 0:
         return uv1
     p0 = uv0.astype(np.float32).reshape(-1, 1, 2)

@@ -80,12 +80,30 @@ BODY_MAX_SHIFT_M = 3.0  # a body fit farther than this from the centroid estimat
 BODY_SIGMA_M = 1.0
 
 
-def body_covariance(ray: np.ndarray, fx: float, baseline_m: float, dsig: float) -> np.ndarray:
+# a body fit's error along the ray depends on the mask's size more than on its distance: with
+# true poses and the targets' refined stereo (four scenarios, every 3rd frame, throwaway script)
+# it is 0.1-0.3 m RMS over 800 px and 2-6 m under 100 px; as a disparity error, about 1/sqrt(n)
+# px (n: the mask's pixels) with a floor of 0.025 px. The along-ray noise of a fit is that, plus
+# BODY_FLOOR_M, where it is below the distance-only model. Target RMSE, GT priors, over the 16
+# sequences of the evaluation set (the scenarios' own seeds and 10-12), median per scenario,
+# distance-only -> this: default 0.74 -> 0.70 m, urban 0.87 -> 0.83, convoy 0.58 -> 0.56,
+# air-threat 2.78 -> 2.71 (better on 14 of the 16; a throwaway script's config overrides)
+BODY_DISPARITY_PX_SQRT_N = 1.0
+BODY_DISPARITY_FLOOR_PX = 0.025
+BODY_FLOOR_M = 0.2
+
+
+def body_covariance(ray: np.ndarray, fx: float, baseline_m: float, dsig: float, n_px: int | None = None) -> np.ndarray:
     """World covariance of a body-fit centre seen along ``ray`` (camera to centre, world): the
-    centroid's noise along the ray (position_sigma_m: stereo depth), BODY_SIGMA_M across it."""
+    centroid's noise along the ray (position_sigma_m: stereo depth), or less for a mask of
+    ``n_px`` pixels (the constants above; an unrefined mask's disparity, ``dsig`` over 0.1 px,
+    keeps at least SGM's 0.25 px), and BODY_SIGMA_M across it."""
     d = float(np.linalg.norm(ray))
     u = ray / max(d, 1e-9)
     along = position_sigma_m(d, fx, baseline_m, dsig)
+    if n_px is not None and n_px > 0:
+        ds = max(BODY_DISPARITY_PX_SQRT_N / np.sqrt(n_px), BODY_DISPARITY_FLOOR_PX, 0.25 if dsig > 0.1 else 0.0)
+        along = min(along, BODY_FLOOR_M + d * d * ds / (fx * max(baseline_m, 1e-6)))
     return BODY_SIGMA_M**2 * np.eye(3) + (along**2 - BODY_SIGMA_M**2) * np.outer(u, u)
 
 
@@ -729,7 +747,8 @@ class DynamicSLAM:
             self._body_ms += 1000 * (time.perf_counter() - tb)
             if fit is not None:
                 c = fit
-                cov = body_covariance(c - self.X[-1][:3, 3], self.K[0, 0], self.meta.baseline_m, dsig)
+                ray = c - self.X[-1][:3, 3]
+                cov = body_covariance(ray, self.K[0, 0], self.meta.baseline_m, dsig, int(masks[tag].sum()))
             if cfg.target_gate > 0 and track.hits >= cfg.min_hits and track.filter is not None:
                 _, xp, Pp = track.filter.predict(t_s)
                 S = Pp[:3, :3] + (np.eye(3) * sigma**2 if cov is None else cov)

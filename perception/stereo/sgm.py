@@ -69,7 +69,11 @@ class SGMStereo:
     def settings(self) -> dict:
         """The params and the sub-pixel table in use, for a run's resolved config."""
         t = self.subpixel
-        table = None if t is None else {"edges_px": list(t.edges), "offsets_px": t.offsets.round(5).tolist()}
+        table = (
+            None
+            if t is None
+            else {"edges_px": list(t.edges), "offsets_px": np.round(t.offsets.astype(float), 5).tolist()}
+        )
         return {**self.params.to_dict(), "subpixel": table}
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:

@@ -243,6 +243,15 @@ def test_body_covariance_is_loose_along_the_ray_and_tight_across():
     np.testing.assert_allclose(across @ C @ across, BODY_SIGMA_M**2, rtol=1e-9)
     np.testing.assert_allclose(C, C.T)
     assert along > BODY_SIGMA_M
+    # a large mask's fit is trusted more along the ray; a small one's no less than the distance model
+    big = u @ body_covariance(ray, 381.0, 0.4, 0.08, n_px=900) @ u
+    np.testing.assert_allclose(np.sqrt(big), 0.2 + 2500 * (1 / 30) / (381.0 * 0.4), rtol=1e-9)
+    assert np.sqrt(big) < 0.5 * along
+    huge = u @ body_covariance(ray, 381.0, 0.4, 0.08, n_px=10000) @ u  # the 0.025 px floor
+    np.testing.assert_allclose(np.sqrt(huge), 0.2 + 2500 * 0.025 / (381.0 * 0.4), rtol=1e-9)
+    np.testing.assert_allclose(u @ body_covariance(ray, 381.0, 0.4, 0.08, n_px=40) @ u, along**2, rtol=1e-9)
+    unrefined = u @ body_covariance(ray, 381.0, 0.4, 0.25, n_px=900) @ u
+    assert unrefined > big
 
 
 def test_a_confirmed_track_refuses_a_measurement_its_filter_cannot_explain():
