@@ -184,6 +184,17 @@ def test_first_pose_puts_the_world_up_along_gravity():
     )
 
 
+def _imu_columns(sc, seconds: float) -> dict:
+    """imu.csv-like columns (t_ns, wx.., ax..) of a GTSAM scenario's noise-free samples."""
+    import gtsam
+
+    runner = gtsam.ScenarioRunner(sc, preint_params({}), 0.005, gtsam.imuBias.ConstantBias())
+    stream = _scenario_imu(sc, runner, seconds)
+    imu = {"t_ns": stream.t, **{f"w{c}": stream.w[:, j] for j, c in enumerate("xyz")}}
+    imu.update({f"a{c}": stream.a[:, j] for j, c in enumerate("xyz")})
+    return imu
+
+
 def test_imu_initialisation_waits_for_tracked_frames():
     """The visual-inertial initialisation takes ``init_frames`` consecutive tracked frames: a lost
     frame's pose (a guess) restarts it, so gravity and velocity never come from guesses."""
@@ -194,10 +205,7 @@ def test_imu_initialisation_waits_for_tracked_frames():
     from perception.slam.system import DynamicSLAM, SlamConfig
 
     sc = gtsam.ConstantTwistScenario(np.array([0.0, 0.05, 0.2]), np.array([4.0, 0.0, 0.3]))
-    runner = gtsam.ScenarioRunner(sc, preint_params({}), 0.005, gtsam.imuBias.ConstantBias())
-    stream = _scenario_imu(sc, runner, 3.0)
-    imu = {"t_ns": stream.t, **{f"w{c}": stream.w[:, j] for j, c in enumerate("xyz")}}
-    imu.update({f"a{c}": stream.a[:, j] for j, c in enumerate("xyz")})
+    imu = _imu_columns(sc, 3.0)
     meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
     slam = DynamicSLAM(meta, SlamConfig(class_offsets="", body_templates=""), imu=imu)
     ready_at = None
@@ -247,10 +255,7 @@ def test_the_velocity_filters_the_visual_position_noise(gain):
     from perception.slam.system import DynamicSLAM, SlamConfig
 
     sc = gtsam.ConstantTwistScenario(np.array([0.0, 0.0, 0.1]), np.array([8.0, 0.0, 0.0]))
-    runner = gtsam.ScenarioRunner(sc, preint_params({}), 0.005, gtsam.imuBias.ConstantBias())
-    stream = _scenario_imu(sc, runner, 4.2)
-    imu = {"t_ns": stream.t, **{f"w{c}": stream.w[:, j] for j, c in enumerate("xyz")}}
-    imu.update({f"a{c}": stream.a[:, j] for j, c in enumerate("xyz")})
+    imu = _imu_columns(sc, 4.2)
     meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
     cfg = SlamConfig(class_offsets="", body_templates="", imu_velocity_gain=gain)
     slam = DynamicSLAM(meta, cfg, imu=imu)
@@ -350,10 +355,7 @@ def test_gyro_predicts_the_rotation_before_the_imu_is_initialised():
     from perception.slam.system import DynamicSLAM, SlamConfig
 
     sc = gtsam.ConstantTwistScenario(np.array([0.3, -0.5, 1.2]), np.array([3.0, 0.2, 0.1]))
-    runner = gtsam.ScenarioRunner(sc, preint_params({}), 0.005, gtsam.imuBias.ConstantBias())
-    stream = _scenario_imu(sc, runner, 1.0)
-    imu = {"t_ns": stream.t, **{f"w{c}": stream.w[:, j] for j, c in enumerate("xyz")}}
-    imu.update({f"a{c}": stream.a[:, j] for j, c in enumerate("xyz")})
+    imu = _imu_columns(sc, 1.0)
     T_body_cam = make_T(so3_exp([-np.pi / 2 + 0.2, 0.1, -np.pi / 2]), [0.3, 0.0, -0.2])
     meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=T_body_cam, raw={})
     slam = DynamicSLAM(meta, SlamConfig(class_offsets="", body_templates=""), imu=imu)
