@@ -134,7 +134,7 @@ def run_bench(
             }
             if v in ("full (GT priors)", "full (learned priors)", "static baseline"):
                 runs_for_plot[v] = (fmt.Run(rd), np.array(e["T_gt_est"]), np.array(e["T_gt_est_targets"]))
-        if orbslam3:
+        if orbslam3 and orbslam3_runs > 0:
             rd = out / "runs" / seq_dir.name / "orbslam3"
             entry["runs"]["ORB-SLAM3 stereo"] = _orbslam3(seq_dir, rd, vocabulary, orbslam3_runs)
         stem = seq_dir.name
@@ -170,7 +170,7 @@ def _orbslam3(seq_dir: Path, rd: Path, vocabulary: Path | None, repeats: int = 3
     if vocabulary is None or not Path(vocabulary).exists():
         return {"skipped": f"no ORB vocabulary ({vocabulary}); pass --vocabulary"}
     runs = []
-    for i in range(max(1, repeats)):
+    for i in range(repeats):
         d = rd if i == 0 else rd.with_name(f"{rd.name}_{i + 1}")
         try:
             orbslam3.run(seq_dir, d, vocabulary)

@@ -226,7 +226,6 @@ def cmd_bench(a: argparse.Namespace) -> int:
         progress=not a.quiet,
         vocabulary=a.vocabulary or DEFAULT_VOCABULARY,
         variants=a.variants,
-        orbslam3=a.orbslam3_runs > 0,
         seeds=a.seeds,
         orbslam3_runs=a.orbslam3_runs,
     )

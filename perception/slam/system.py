@@ -728,7 +728,8 @@ class DynamicSLAM:
         self.assoc = {k: assoc, k - 1: self.assoc.get(k - 1, {})}
         for tag, track in assoc.items():
             track.votes[cls[tag]] += 1
-            if int(masks[tag].sum()) < cfg.min_target_px:
+            n_px = int(masks[tag].sum())
+            if n_px < cfg.min_target_px:
                 continue  # too few pixels to place it: the track keeps its vote, coasts on its filter
             c = centroid(masks[tag], depth, self.K, self.X[-1], track.class_id)
             if c is None or not np.all(np.isfinite(c)):
@@ -748,7 +749,7 @@ class DynamicSLAM:
             if fit is not None:
                 c = fit
                 ray = c - self.X[-1][:3, 3]
-                cov = body_covariance(ray, self.K[0, 0], self.meta.baseline_m, dsig, int(masks[tag].sum()))
+                cov = body_covariance(ray, self.K[0, 0], self.meta.baseline_m, dsig, n_px)
             if cfg.target_gate > 0 and track.hits >= cfg.min_hits and track.filter is not None:
                 _, xp, Pp = track.filter.predict(t_s)
                 S = Pp[:3, :3] + (np.eye(3) * sigma**2 if cov is None else cov)
