@@ -334,8 +334,13 @@ class _Scene:
         Mr = M.reshape(hc, g, wc, g)
         cnt = Mr.sum((1, 3))
         self.M = cnt * 2 >= g * g  # target cells
-        Dm = np.where(M, D, 0).reshape(hc, g, wc, g).sum((1, 3))
-        self.Dm = np.where(cnt > 0, Dm / np.maximum(cnt, 1), 0.0)  # mean target depth per cell
+        # mean target depth per cell, of the mask pixels stereo gave a depth (a hole in the target's
+        # disparity is not sky: as 1e4 m it made one cell's residual dominate the fit's cost)
+        Mz = M & (D > 0) & (D < 1e4)
+        nz = Mz.reshape(hc, g, wc, g).sum((1, 3))
+        Dm = np.where(Mz, D, 0).reshape(hc, g, wc, g).sum((1, 3))
+        self.Dm = np.where(nz > 0, Dm / np.maximum(nz, 1), 0.0)
+        self.Mz = self.M & (nz > 0)  # target cells with a depth
         # background: the nearest depth the cell's non-target pixels see (unknown cells stay -1)
         Db = np.where(M | (D < 0), np.inf, D).reshape(hc, g, wc, g).min((1, 3))
         self.Db = np.where(np.isfinite(Db), Db, -1.0)
@@ -386,7 +391,7 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
         E = C if S is None else C | swept
         uncovered = M & ~E
         free = C & ~M & (scene.Db >= 0) & (scene.Db > Z + CARVE_MARGIN_M)
-        both = M & C
+        both = scene.Mz & C
         # silhouette: pull toward uncovered target cells, push out of free space (camera x right, y down)
         rx, ry = [], []
         if uncovered.any() and E.any():

@@ -71,6 +71,7 @@ from sim.geometry import inv_T, make_T
 # convoy 2.28 / 1.57 / 1.15 m, default 1.48 / 1.48 / 0.99 m, air-threat 2.57 / 2.25 / 2.25 m; GT
 # priors unchanged but for air-threat's IDF1 (0.77 -> 0.72 with 5 m; RMSE 2.86 -> 2.87 m)
 REID_MAX_M = 5.0
+FAR_FALLBACK_INLIERS = 3  # fewer near static points than this many times min_inliers: far ones join
 BODY_MAX_SHIFT_M = 3.0  # a body fit farther than this from the centroid estimate is not trusted
 # the filter's noise of a body-fit centre across the viewing ray (m). Per frame the fit errs by
 # ~0.2-0.3 m across the ray, but the errors are correlated over frames; target RMSE (GT priors)
@@ -115,6 +116,7 @@ class SlamConfig:
     use_masks: bool = True
     orb_features: int = 1500
     max_depth_m: float = 60.0  # stereo depth beyond this is too noisy for pose estimation
+    far_depth_m: float = 200.0  # ... unless too few points are nearer: then up to this
     min_inliers: int = 15
     reproj_px: float = 2.0
     init_frames: int = 10
@@ -242,6 +244,8 @@ class SlamConfig:
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
+        if self.far_depth_m < self.max_depth_m:
+            raise ValueError(f"far_depth_m ({self.far_depth_m}) must be >= max_depth_m ({self.max_depth_m})")
         if not 0 < self.imu_velocity_gain <= 1:
             raise ValueError(f"imu_velocity_gain must be in (0, 1], got {self.imu_velocity_gain}")
         if self.mode == "static":
@@ -473,7 +477,12 @@ class DynamicSLAM:
         X_prev = self.X[-1]
         p = prev["feats"]
         static_tags = {0} | self._static_tags(k - 1)
-        sel = (p.depth > 0.5) & (p.depth < cfg.max_depth_m) & np.isin(p.tag, list(static_tags))
+        static = np.isin(p.tag, list(static_tags)) & (p.depth > 0.5)
+        sel = static & (p.depth < cfg.max_depth_m)
+        if sel.sum() < FAR_FALLBACK_INLIERS * cfg.min_inliers:
+            # a high or open view where nearly all the ground is far: the far points join. Their
+            # depth is poor, but the image motion of a point 100 m away hardly depends on it
+            sel = static & (p.depth < cfg.far_depth_m)
         sub = fe.Features(p.uv[sel], p.desc[sel], p.depth[sel], p.tag[sel], p.track[sel])
         if cfg.use_flow and prev["flow"] is not None:
             idx, uv, cur_idx = fe.flow_matches(sub, feats, prev["flow"])

@@ -143,6 +143,24 @@ def test_a_target_cut_by_the_image_border_is_placed_by_what_is_visible():
     assert np.linalg.norm(fit.centre - centre) < 0.2 < np.linalg.norm(vis - centre)
 
 
+def test_holes_in_the_targets_stereo_depth_do_not_count_as_sky():
+    # stereo leaves some of the mask without a disparity (depth 0): those pixels say nothing of
+    # the body's depth. Taken as sky (1e4 m) they gave a cost of 712 for the scattered holes, and
+    # with the top rows gone too a centre 21 m off
+    yaw = 0.6
+    mask, depth, T = _view(CENTRE, yaw)
+    holed = depth.copy()
+    ys, xs = np.nonzero(mask)
+    holed[ys[::7], xs[::7]] = 0.0  # one mask pixel in 7
+    full = fit_body(_template(), mask, depth, K, T, START, (yaw,), iters=20)
+    scattered = fit_body(_template(), mask, holed, K, T, START, (yaw,), iters=20)
+    assert scattered.cost < full.cost + 0.01
+    holed[ys[(ys - ys.min()) < 4], xs[(ys - ys.min()) < 4]] = 0.0  # and the top rows
+    fit = fit_body(_template(), mask, holed, K, T, START, (yaw,), iters=20)
+    assert fit.cost < 0.3
+    assert np.linalg.norm(fit.centre - CENTRE) < CELL_M, fit.centre - CENTRE  # within the fit's cell
+
+
 def test_too_small_a_mask_gives_no_fit():
     mask, depth, T = _view(CENTRE, 0.0)
     tiny = np.zeros_like(mask)

@@ -345,6 +345,49 @@ def test_the_imu_prediction_keeps_an_unmasked_moving_majority_out_of_the_pose(ga
         assert err > 0.3 and slam.lost == []
 
 
+@pytest.mark.parametrize("far_depth_m", [200.0, 60.0])
+def test_far_points_carry_the_pose_when_no_near_ones_are_left(far_depth_m):
+    """A view from high up: every static point is 70-150 m away, beyond max_depth_m. They join
+    the pose estimate (the frame is tracked); without them (far_depth_m = max_depth_m) it is lost."""
+    from types import SimpleNamespace
+
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    rng = np.random.default_rng(7)
+    T_true = make_T(so3_exp([0.01, -0.03, 0.004]), [0.3, 0.0, 0.8])  # camera k-1 -> k
+    n = 40
+    ij = np.column_stack([rng.integers(40, 600, n), rng.integers(200, 440, n)])
+    uv = ij.astype(float)  # keypoints on whole pixels, where the flow field holds their motion
+    z = rng.uniform(70, 150, n)
+    X = fe.backproject(K, uv, z) @ T_true[:3, :3].T + T_true[:3, 3]
+    uv1 = np.column_stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]])
+    flow = np.zeros((480, 640, 2), np.float32)
+    flow[ij[:, 1], ij[:, 0]] = uv1 - uv
+    feats = fe.Features(uv, np.zeros((n, 32), np.uint8), z, np.zeros(n, np.int64), np.arange(n))
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", far_depth_m=far_depth_m)
+    slam = DynamicSLAM(meta, cfg)
+    slam.X = [np.eye(4)]
+    slam._predict = lambda k: (np.eye(4), None)
+    empty = fe.Features(
+        np.zeros((0, 2)), np.zeros((0, 32), np.uint8), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, int)
+    )
+    X_k = slam._track(1, {"feats": feats, "flow": flow}, empty)
+    if far_depth_m > cfg.max_depth_m:
+        assert slam.lost == []
+        assert np.linalg.norm((X_k @ T_true)[:3, 3]) < 0.05  # X_k = T_true^-1 when right
+        assert rot_angle_deg((X_k @ T_true)[:3, :3]) < 0.01
+    else:
+        assert slam.lost == [1]
+
+
+def test_far_depth_below_max_depth_is_refused():
+    from perception.slam.system import SlamConfig
+
+    with pytest.raises(ValueError, match="far_depth_m"):
+        SlamConfig(far_depth_m=30.0).resolved()
+
+
 def test_gyro_predicts_the_rotation_before_the_imu_is_initialised():
     """Before gravity and velocity are known, the prior on the frame-to-frame motion is the gyro's
     rotation (through the camera mount), with no say on the translation."""
