@@ -204,6 +204,7 @@ def cmd_slam(a: argparse.Namespace) -> int:
         stereo_subpixel=not a.no_subpixel,
         klt_refine=not a.no_klt,
         **({"body_templates": ""} if a.no_body_fit else {}),
+        **({"far_depth_m": a.far_depth} if a.far_depth is not None else {}),
     )
     r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite, feed=a.feed)
     ms = r["timing"]["per_stage_ms"]
@@ -396,6 +397,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sl.add_argument(
         "--mask-margin", type=int, default=4, metavar="PX", help="keypoints this near a mask are not background"
+    )
+    sl.add_argument(
+        "--far-depth",
+        type=float,
+        metavar="M",
+        help="where under 45 static points lie within 60 m, those this near join the pose (default 200; 60: never)",
     )
     sl.add_argument(
         "--no-subpixel", action="store_true", help="ablation: SGM's own disparities, not the learned sub-pixel table"
