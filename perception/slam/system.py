@@ -245,7 +245,10 @@ class SlamConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
         if self.far_depth_m < self.max_depth_m:
-            raise ValueError(f"far_depth_m ({self.far_depth_m}) must be >= max_depth_m ({self.max_depth_m})")
+            raise ValueError(
+                f"far_depth_m ({self.far_depth_m}) must be >= max_depth_m ({self.max_depth_m}); "
+                "equal to it turns the far-point fallback off"
+            )
         if not 0 < self.imu_velocity_gain <= 1:
             raise ValueError(f"imu_velocity_gain must be in (0, 1], got {self.imu_velocity_gain}")
         if self.mode == "static":
