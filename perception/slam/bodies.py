@@ -254,8 +254,8 @@ class HeadingSearch:
     What limits it (session 7, throwaway scripts on the 16 evaluation sequences, GT masks and
     stereo depth): with the true camera poses and all 12 headings fitted on every 3rd frame, each
     start putting the body's middle at the same place, a parked tank's best heading over the frames
-    was still 40-60 deg off on 3 of 7 sequences and a half turn off on 2; the launchers,
-    helicopters, jeeps and transports came out within 20 deg. A parked tank's turret slews 40-90
+    was still 40-60 deg off on 3 of 5 sequences (with 12 iterations a fit instead of 6, 120-175 deg
+    off on 3); the launchers, helicopters, jeeps and transports came out within 20 deg. A parked tank's turret slews 40-90
     deg about an offset of up to 29 deg and its gun is 2-4 px thick, so its silhouette says little
     of the hull's heading, and its centre (the middle of its box with the gun) is 1.4 m ahead of the
     hull's. Tried and not kept: a frame + heading cost model fitted by median polish, with the best
