@@ -255,14 +255,15 @@ class HeadingSearch:
     stereo depth): with the true camera poses and all 12 headings fitted on every 3rd frame, each
     start putting the body's middle at the same place, a parked tank's best heading over the frames
     was still 40-60 deg off on 3 of 5 sequences (with 12 iterations a fit instead of 6, 120-175 deg
-    off on 3); the launchers, helicopters, jeeps and transports came out within 20 deg. A parked tank's turret slews 40-90
-    deg about an offset of up to 29 deg and its gun is 2-4 px thick, so its silhouette says little
-    of the hull's heading, and its centre (the middle of its box with the gun) is 1.4 m ahead of the
-    hull's. Tried and not kept: a frame + heading cost model fitted by median polish, with the best
-    heading re-checked against its half turn every 3rd frame (two tanks right, a truck 90 deg off:
-    target RMSE over the 12 ground sequences 0.83 -> 0.86 m mean); the centre averaged over the
-    headings by their evidence (worse where the heading was right); a distance-weighted silhouette
-    cost. A template with the turret as its own part is what is left to try."""
+    off on 3); the launchers, helicopters, jeeps and transports came out within 20 deg. A parked
+    tank's turret slews 40-90 deg about an offset of up to 29 deg and its gun is 2-4 px thick, so
+    its silhouette says little of the hull's heading, and its centre (the middle of its box with
+    the gun) is 1.4 m ahead of the hull's. Tried and not kept: a frame + heading cost model fitted
+    by median polish, with the best heading re-checked against its half turn every 3rd frame (two
+    tanks right, a truck 90 deg off: target RMSE over the 12 ground sequences 0.83 -> 0.86 m
+    mean); the centre averaged over the headings by their evidence (worse where the heading was
+    right); a distance-weighted silhouette cost. A template with the turret as its own part is
+    what is left to try."""
 
     def __init__(self, n: int = 12, per_frame: int = 4, rounds: int = 2):
         self.spacing = 2 * np.pi / n

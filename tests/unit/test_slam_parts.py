@@ -315,28 +315,38 @@ def _majority_mover_frame(rng, T_true):
     return feats, flow
 
 
+def _bare_slam(**cfg):
+    """A DynamicSLAM with no IMU, offsets or templates, its first pose the identity: for calling
+    ``_track`` on hand-made features."""
+    from types import SimpleNamespace
+
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    slam = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", body_templates="", **cfg))
+    slam.X = [np.eye(4)]
+    return slam
+
+
+def _no_features() -> fe.Features:
+    return fe.Features(
+        np.zeros((0, 2)), np.zeros((0, 32), np.uint8), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, int)
+    )
+
+
 @pytest.mark.parametrize("gate_px, jump_m", [(5.0, 0.25), (0.0, 0.25), (0.0, 0.0)])
 def test_the_imu_prediction_keeps_an_unmasked_moving_majority_out_of_the_pose(gate_px, jump_m):
     """Most matched points belong to a target the masks missed. The IMU's prediction (here the
     true motion) gates them out of PnP; without the gate the jump test refuses the wrong motion
     (the frame counts as lost, the IMU carries it); with neither, the target's motion wins."""
-    from types import SimpleNamespace
-
-    from perception.slam.system import DynamicSLAM, SlamConfig
-
     rng = np.random.default_rng(4)
     T_true = make_T(so3_exp([0.002, -0.01, 0.001]), [0.05, 0.0, 0.7])  # camera k-1 -> k
     feats, flow = _majority_mover_frame(rng, T_true)
-    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
-    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", imu_gate_px=gate_px, imu_max_jump_m=jump_m)
-    slam = DynamicSLAM(meta, cfg)
-    slam.X, slam.imu_ready = [np.eye(4)], True
+    slam = _bare_slam(imu_gate_px=gate_px, imu_max_jump_m=jump_m)
+    slam.imu_ready = True
     info = np.diag([1 / 0.05**2] * 3 + [1 / np.radians(0.02) ** 2] * 3)
     slam._predict = lambda k: (T_true, (T_true, info))
-    empty = fe.Features(
-        np.zeros((0, 2)), np.zeros((0, 32), np.uint8), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, int)
-    )
-    X = slam._track(1, {"feats": feats, "flow": flow}, empty)
+    X = slam._track(1, {"feats": feats, "flow": flow}, _no_features())
     err = np.linalg.norm((X @ T_true)[:3, 3])  # X = T_true^-1 when right
     if gate_px > 0 or jump_m > 0:
         assert err < 0.01
@@ -349,10 +359,6 @@ def test_the_imu_prediction_keeps_an_unmasked_moving_majority_out_of_the_pose(ga
 def test_far_points_carry_the_pose_when_no_near_ones_are_left(far_depth_m):
     """A view from high up: every static point is 70-150 m away, beyond max_depth_m. They join
     the pose estimate (the frame is tracked); without them (far_depth_m = max_depth_m) it is lost."""
-    from types import SimpleNamespace
-
-    from perception.slam.system import DynamicSLAM, SlamConfig
-
     rng = np.random.default_rng(7)
     T_true = make_T(so3_exp([0.01, -0.03, 0.004]), [0.3, 0.0, 0.8])  # camera k-1 -> k
     n = 40
@@ -364,16 +370,10 @@ def test_far_points_carry_the_pose_when_no_near_ones_are_left(far_depth_m):
     flow = np.zeros((480, 640, 2), np.float32)
     flow[ij[:, 1], ij[:, 0]] = uv1 - uv
     feats = fe.Features(uv, np.zeros((n, 32), np.uint8), z, np.zeros(n, np.int64), np.arange(n))
-    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
-    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", far_depth_m=far_depth_m)
-    slam = DynamicSLAM(meta, cfg)
-    slam.X = [np.eye(4)]
+    slam = _bare_slam(far_depth_m=far_depth_m)
     slam._predict = lambda k: (np.eye(4), None)
-    empty = fe.Features(
-        np.zeros((0, 2)), np.zeros((0, 32), np.uint8), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, int)
-    )
-    X_k = slam._track(1, {"feats": feats, "flow": flow}, empty)
-    if far_depth_m > cfg.max_depth_m:
+    X_k = slam._track(1, {"feats": feats, "flow": flow}, _no_features())
+    if far_depth_m > slam.cfg.max_depth_m:
         assert slam.lost == []
         assert np.linalg.norm((X_k @ T_true)[:3, 3]) < 0.05  # X_k = T_true^-1 when right
         assert rot_angle_deg((X_k @ T_true)[:3, :3]) < 0.01
