@@ -262,8 +262,17 @@ class HeadingSearch:
     by median polish, with the best heading re-checked against its half turn every 3rd frame (two
     tanks right, a truck 90 deg off: target RMSE over the 12 ground sequences 0.83 -> 0.86 m
     mean); the centre averaged over the headings by their evidence (worse where the heading was
-    right); a distance-weighted silhouette cost. A template with the turret as its own part is
-    what is left to try."""
+    right); a distance-weighted silhouette cost. Session 8, the 12 ground sequences with GT
+    priors (mean target RMSE 0.83 m): screening on SGM's own depth where it covers 80 % of the
+    mask instead of the refined disparity plane, which flattens the shape (0.76 m), the sum of
+    both screenings' costs (0.75 m), twice as many rounds (0.79 m), with the mask's 2 px rim left
+    out of SGM's depth (worse on urban seed 10); each moved single targets both ways (default's
+    tanks 1.85 / 2.45 -> 0.86 / 0.81 m with SGM's depth, urban seed 10's truck 0.29 -> 2.44 m),
+    so none was kept. The footprint of a parked tank's points over its frames, with the true
+    poses, gives the hull's axis within 1 deg on ground-truth depth; on SGM's, within 6 deg on
+    default's woodland but 40-80 deg off on convoy's desert, where SGM has depth on 1-10 % of a
+    tank's pixels. A template with the turret as
+    its own part is what is left to try."""
 
     def __init__(self, n: int = 12, per_frame: int = 4, rounds: int = 2):
         self.spacing = 2 * np.pi / n
