@@ -200,6 +200,7 @@ def cmd_slam(a: argparse.Namespace) -> int:
         target_lag=a.target_lag,
         reid_frames=a.reid_frames,
         min_target_px=a.min_target_px,
+        max_target_range_m=a.max_target_range,
         mask_margin_px=a.mask_margin,
         stereo_subpixel=not a.no_subpixel,
         klt_refine=not a.no_klt,
@@ -403,6 +404,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="M",
         help="where under 45 static points lie within 60 m, those this near join the pose (default 200; 60: never)",
+    )
+    sl.add_argument(
+        "--max-target-range",
+        type=float,
+        default=150.0,
+        metavar="M",
+        help="targets farther than this are tracked but not reported (stereo depth errs by metres there; 0: no limit)",
     )
     sl.add_argument(
         "--no-subpixel", action="store_true", help="ablation: SGM's own disparities, not the learned sub-pixel table"

@@ -157,6 +157,14 @@ class SlamConfig:
     # 1.51 / 1.41 / 1.16 / 0.78 m, 0.91 / 0.92 / 0.89 / 0.85; convoy 0.40 / 0.37 / 0.34 / 0.30 m,
     # 0.95 / 0.95 / 0.95 / 0.92; default 0.32 m throughout. Larger floors buy RMSE with coverage
     min_target_px: int = 30
+    # a target farther from the camera than this (its filtered position) is tracked but not
+    # reported (targets.csv, the online estimate): at 150 m its disparity is 1 px and its depth
+    # errs by 10-20 m. Target RMSE / MOTA, GT priors, the 60 frames of air-threat seeds 10, 11, 12
+    # and the original, unlimited -> 150 m: 1.49 / 0.91 -> 1.49 / 0.91, 2.72 / 0.84 -> 2.02 /
+    # 0.83, 2.85 / 0.68 -> 1.50 / 0.69, 2.78 / 0.59 -> 2.27 / 0.64 (120 m: 1.51-1.89 m, MOTA
+    # 0.56-0.89); no target of the ground scenarios is that far (a throwaway script cutting the
+    # rows of runs). 0 reports every distance
+    max_target_range_m: float = 150.0
     # per-class offsets of the visible centre from the target's centre, learned on the training
     # split (perception/slam/shapes.py); "" = none
     class_offsets: str = str(DEFAULT_OFFSETS)
@@ -253,6 +261,8 @@ class SlamConfig:
             raise ValueError(f"imu_velocity_gain must be in (0, 1], got {self.imu_velocity_gain}")
         if self.mode == "static":
             return SlamConfig(**{**asdict(self), "imu": "off", "use_flow": False, "use_masks": False})
+        if self.max_target_range_m < 0:
+            raise ValueError(f"max_target_range_m must be >= 0 (0 = no limit), got {self.max_target_range_m}")
         if self.body_yaws < 1:
             raise ValueError(f"body_yaws must be >= 1, got {self.body_yaws}")
         if self.imu == "tight" and self.backend != "window":
@@ -777,7 +787,9 @@ class DynamicSLAM:
             if vel is not None and moving:
                 track.filter.update_velocity(*vel)
             p, v = track.filter.position, track.filter.velocity
-            self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving])
+            rng = cfg.max_target_range_m
+            far = rng > 0 and float(np.linalg.norm(p - self.X[-1][:3, 3])) > rng
+            self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving], far=far)
             if self.smoother is not None:
                 for row, x in self.smoother.add(track.id, len(self.rows) - 1, track.filter):
                     self.rows.f[row] = x
@@ -909,21 +921,23 @@ class DynamicSLAM:
 
 class RowLog:
     """The per-frame target rows [frame, t_ns, track id, class id, x, y, z, vx, vy, vz, moving] in
-    growable numpy buffers (~90 bytes a row instead of a Python list's ~500)."""
+    growable numpy buffers (~90 bytes a row instead of a Python list's ~500). A row logged
+    ``far`` (beyond ``SlamConfig.max_target_range_m``) keeps its place for the smoother but is not
+    reported by ``all`` and ``last``."""
 
     def __init__(self, capacity: int = 1024):
-        self.i = np.zeros((capacity, 5), np.int64)  # frame, t_ns, track, class, moving
+        self.i = np.zeros((capacity, 6), np.int64)  # frame, t_ns, track, class, moving, far
         self.f = np.zeros((capacity, 6))  # position, velocity
         self.n = 0
 
     def __len__(self) -> int:
         return self.n
 
-    def append(self, r: list) -> None:
+    def append(self, r: list, far: bool = False) -> None:
         if self.n == len(self.i):
             self.i = np.concatenate([self.i, np.zeros_like(self.i)])
             self.f = np.concatenate([self.f, np.zeros_like(self.f)])
-        self.i[self.n] = [r[0], r[1], r[2], r[3], r[10]]
+        self.i[self.n] = [r[0], r[1], r[2], r[3], r[10], int(far)]
         self.f[self.n] = r[4:10]
         self.n += 1
 
@@ -932,14 +946,14 @@ class RowLog:
         return [int(a[0]), int(a[1]), int(a[2]), int(a[3]), *map(float, b), int(a[4])]
 
     def all(self):
-        return (self._row(j) for j in range(self.n))
+        return (self._row(j) for j in range(self.n) if not self.i[j, 5])
 
     def last(self, frame: int) -> list[list]:
-        """The rows of ``frame`` when it is the last frame logged."""
+        """The reported rows of ``frame`` when it is the last frame logged."""
         j = self.n
         while j > 0 and self.i[j - 1, 0] == frame:
             j -= 1
-        return [self._row(m) for m in range(j, self.n)]
+        return [self._row(m) for m in range(j, self.n) if not self.i[m, 5]]
 
     def rotate(self, R: np.ndarray) -> None:
         self.f[: self.n, :3] = self.f[: self.n, :3] @ R.T

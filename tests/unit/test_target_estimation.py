@@ -296,3 +296,37 @@ def test_a_mask_too_small_to_place_gives_no_measurement_but_keeps_its_vote():
         (tr,) = slam.tracker.tracks.values()
         assert tr.votes[8] == 1
         assert (tr.hits == 1) == placed and (tr.filter is not None) == placed
+
+
+def test_a_target_beyond_the_stereo_range_is_tracked_but_not_reported(tmp_path):
+    """A confirmed track measured 200 m away takes the measurement (its filter moves, its hits
+    count) but neither the online estimate nor targets.csv report it; at 30 m, or with the limit
+    off (0), it is reported."""
+    from sim import format as fmt
+
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    for z, limit, reported in ((200.0, 150.0, False), (30.0, 150.0, True), (200.0, 0.0, True)):
+        slam = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", body_templates="", max_target_range_m=limit))
+        slam.X, slam.t_ns = [np.eye(4), np.eye(4)], [0, 100_000_000]
+        tr = _lost_track(slam, 1, 8, [0.0, 0.0, z + 0.5], [0.0, 0.0, 0.0], last_frame=0, t=0.0)
+        tr.filter.P[:3, :3] = np.eye(3) * 100.0  # a far target's filter is loose along the ray
+        tr.hits = 10
+        P = np.array([0.0, 0.0, z])
+        mask = _mask_at(K, P)
+        tr.last_mask = mask
+        slam._masks, slam._refined = {5: mask}, {5}
+        pri = SimpleNamespace(detections=[{"id": 5, "class_id": 8}])
+        slam._objects(1, pri, np.where(mask, 5, 0), np.where(mask, z, 0.0).astype(np.float32), None)
+        assert tr.hits == 11 and tr.filter.position[2] < z + 0.5  # tracked either way
+        assert [t["id"] for t in slam.estimate(1).targets] == ([1] if reported else [])
+        out = tmp_path / f"{z:.0f}-{limit:.0f}"
+        slam.write(out, {"frames": 2, "lost": [], "fps": 1.0, "seconds": 1.0}, {})
+        assert fmt.Run(out).targets()["track_id"].tolist() == ([1] if reported else [])
+
+
+def test_a_negative_target_range_is_refused():
+    import pytest
+
+    with pytest.raises(ValueError, match="max_target_range_m"):
+        SlamConfig(max_target_range_m=-1.0).resolved()
