@@ -159,11 +159,12 @@ class SlamConfig:
     min_target_px: int = 30
     # a target farther from the camera than this (its filtered position) is tracked but not
     # reported (targets.csv, the online estimate): at 150 m its disparity is 1 px and its depth
-    # errs by 10-20 m. Target RMSE / MOTA, GT priors, the 60 frames of air-threat seeds 10, 11, 12
-    # and the original, unlimited -> 150 m: 1.49 / 0.91 -> 1.49 / 0.91, 2.72 / 0.84 -> 2.02 /
-    # 0.83, 2.85 / 0.68 -> 1.50 / 0.69, 2.78 / 0.59 -> 2.27 / 0.64 (120 m: 1.51-1.89 m, MOTA
-    # 0.56-0.89); no target of the ground scenarios is that far (a throwaway script cutting the
-    # rows of runs). 0 reports every distance
+    # errs by 10-20 m. Target RMSE (m) / MOTA, GT priors, 60 frames of air-threat, seeds 10, 11, 12
+    # and the preset's, unlimited -> 150 m: 1.49 / 0.91 -> 1.49 / 0.91, 2.72 / 0.84 -> 2.03 /
+    # 0.82, 2.85 / 0.68 -> 1.50 / 0.68, 2.78 / 0.59 -> 2.24 / 0.63; the 12 ground sequences of
+    # those seeds unchanged (a throwaway script running `bfm slam` and `bfm eval` on each; cutting
+    # the rows of the unlimited runs at 120 m instead gave 1.47-1.89 m with MOTA 0.56-0.89). 0
+    # reports every distance
     max_target_range_m: float = 150.0
     # per-class offsets of the visible centre from the target's centre, learned on the training
     # split (perception/slam/shapes.py); "" = none
