@@ -14,6 +14,8 @@ import json
 import platform
 from pathlib import Path
 
+from perception.segmentation.infer import OVERLAP_IOU
+
 
 def _dataset_command(data: Path | None, fallback: str) -> str:
     """The `bfm dataset` command that made ``data`` (from its dataset.json), or ``fallback``."""
@@ -91,7 +93,8 @@ def card(run: Path, scores: Path, weights: Path, data: Path | None = None, previ
         "",
         f"Frames scored: {seg.get('frames_scored')}, GT instances: {seg.get('gt_instances')}; "
         f"inference {sc.get('timing_ms_per_frame', {}).get('segmentation', float('nan')):.0f} ms per 640x480 frame "
-        f"({sc.get('machine')}).",
+        f"({sc.get('machine')}). Scored as `bfm priors` runs the model: detections of score >= 0.5, and one "
+        f"whose mask overlaps a more confident one's by more than IoU {OVERLAP_IOU} dropped (any class).",
         "",
         "Per class: "
         + ", ".join(

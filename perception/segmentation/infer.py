@@ -2,7 +2,8 @@
 instance its own tag) plus detections [{"id", "class_id", "score", "box_xyxy"}].
 
 Instances are painted in ascending score, so where masks overlap the most confident one wins;
-tags are 1..N in descending score. A weights file (``torch.save`` of {"preset", "state_dict",
+tags are 1..N in descending score. A mask that mostly repeats a more confident one (IoU above
+``OVERLAP_IOU``, whatever the class) is dropped first. A weights file (``torch.save`` of {"preset", "state_dict",
 ...}) is what `bfm train-seg` writes and what ships in ``assets/models/``.
 """
 
@@ -13,6 +14,16 @@ from pathlib import Path
 import numpy as np
 
 from perception.segmentation.model import build_model, get_preset
+
+# class-agnostic suppression of duplicate masks (torchvision's NMS is per class: the same vehicle
+# comes out as a tank and as an MRAP). Validation split of train-v3, 100 frames, the 9600-step
+# model, score >= 0.5, IoU above which the less confident is dropped, none / 0.5 / 0.3: type
+# accuracy 0.811 / 0.814 / 0.820, mIoU 0.774 / 0.774 / 0.776, segm mAP 0.268 / 0.274 / 0.279,
+# precision 0.518 / 0.702 / 0.768, recall 0.708 throughout (a throwaway script; 0.2 and 0.1 and
+# a containment rule did no better). On the test split, `python -m eval.priors_bench`, none ->
+# 0.3: mAP 0.258 -> 0.266, mAP@.5 0.500 -> 0.516, precision 0.497 -> 0.762, type accuracy and
+# mIoU unchanged (0.770, 0.775)
+OVERLAP_IOU = 0.3
 
 
 def default_device() -> str:
@@ -41,21 +52,55 @@ def load_weights(path: str | Path, device: str | None = None):
     return model, {k: v for k, v in blob.items() if k != "state_dict"}
 
 
-def to_labels(output: dict, shape: tuple[int, int], score_thresh: float = 0.5, mask_thresh: float = 0.5):
-    """(uint16 label image, detections) from one torchvision Mask R-CNN output dict."""
+def _grow(box: np.ndarray) -> np.ndarray:
+    """A detection box grown to hold its whole pasted mask (torchvision pastes the 28x28 mask on
+    the box widened by 2/28, about 4 % a side) plus a pixel."""
+    pad = 0.05 * (box[2:] - box[:2]) + 1.0
+    return np.concatenate([box[:2] - pad, box[2:] + pad])
+
+
+def _mask_iou(a: np.ndarray, b: np.ndarray, box_a: np.ndarray, box_b: np.ndarray) -> float:
+    """IoU of two full-image boolean masks, counted inside their grown boxes' union (0 when those
+    do not overlap)."""
+    box_a, box_b = _grow(box_a), _grow(box_b)
+    lo, hi = np.maximum(box_a[:2], box_b[:2]), np.minimum(box_a[2:], box_b[2:])
+    if (hi <= lo).any():
+        return 0.0
+    u0, v0 = np.maximum(np.floor(np.minimum(box_a[:2], box_b[:2])).astype(int), 0)
+    u1, v1 = np.ceil(np.maximum(box_a[2:], box_b[2:])).astype(int) + 1
+    ra, rb = a[v0:v1, u0:u1], b[v0:v1, u0:u1]
+    inter = np.count_nonzero(ra & rb)
+    return inter / max(np.count_nonzero(ra | rb), 1)
+
+
+def to_labels(
+    output: dict,
+    shape: tuple[int, int],
+    score_thresh: float = 0.5,
+    mask_thresh: float = 0.5,
+    overlap_iou: float = OVERLAP_IOU,
+):
+    """(uint16 label image, detections) from one torchvision Mask R-CNN output dict. A detection
+    whose mask overlaps a more confident one's by more than ``overlap_iou`` (mask IoU, any class)
+    is dropped; 1 keeps every detection."""
     scores = output["scores"].detach().cpu().numpy()
     keep = np.flatnonzero(scores >= score_thresh)
     order = keep[np.argsort(-scores[keep], kind="stable")]
     labels = np.zeros(shape, np.uint16)
     dets = []
-    masks = output["masks"].detach().cpu().numpy()[:, 0] if len(order) else None
+    masks = output["masks"].detach().cpu().numpy()[:, 0] >= mask_thresh if len(order) else None
     boxes = output["boxes"].detach().cpu().numpy()
     classes = output["labels"].detach().cpu().numpy()
-    for tag, k in reversed(list(enumerate(order, 1))):  # low scores first: the best is painted last
-        m = masks[k] >= mask_thresh
-        if not m.any():
+    kept: list[int] = []
+    for k in order:  # most confident first
+        if not masks[k].any():
             continue
-        labels[m] = tag
+        if overlap_iou < 1 and any(_mask_iou(masks[k], masks[j], boxes[k], boxes[j]) > overlap_iou for j in kept):
+            continue  # the same object again, mostly under another class
+        kept.append(k)
+    order = kept
+    for tag, k in reversed(list(enumerate(order, 1))):  # low scores first: the best is painted last
+        labels[masks[k]] = tag
     present = set(np.unique(labels).tolist())
     for tag, k in enumerate(order, 1):
         if tag in present:
@@ -80,6 +125,7 @@ class Segmenter:
         device: str | None = None,
         score_thresh: float = 0.5,
         mask_thresh: float = 0.5,
+        overlap_iou: float = OVERLAP_IOU,
     ):
         if model is None:
             model, self.info = load_weights(weights, device)
@@ -89,6 +135,7 @@ class Segmenter:
         self.device = next(model.parameters()).device
         self.score_thresh = score_thresh
         self.mask_thresh = mask_thresh
+        self.overlap_iou = overlap_iou
 
     def __call__(self, rgb: np.ndarray):
         import torch
@@ -100,4 +147,4 @@ class Segmenter:
             out = self.model([x])[0]
         if was_training:
             self.model.train()
-        return to_labels(out, rgb.shape[:2], self.score_thresh, self.mask_thresh)
+        return to_labels(out, rgb.shape[:2], self.score_thresh, self.mask_thresh, self.overlap_iou)

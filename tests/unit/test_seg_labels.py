@@ -1,0 +1,46 @@
+"""The label image and detections made from a Mask R-CNN output (perception/segmentation/infer.py)."""
+
+import numpy as np
+import torch
+
+from perception.segmentation.infer import to_labels
+
+H, W = 60, 80
+
+
+def _output(dets):
+    """A torchvision-style output dict from [(score, class, (x0, y0, x1, y1) of a box mask)]."""
+    masks = torch.zeros((len(dets), 1, H, W))
+    for i, (_, _, (x0, y0, x1, y1)) in enumerate(dets):
+        masks[i, 0, y0:y1, x0:x1] = 0.9
+    return {
+        "scores": torch.tensor([d[0] for d in dets]),
+        "labels": torch.tensor([d[1] for d in dets]),
+        "boxes": torch.tensor([d[2] for d in dets], dtype=torch.float32),
+        "masks": masks,
+    }
+
+
+def test_a_duplicate_under_another_class_is_dropped_and_neighbours_are_kept():
+    out = _output(
+        [
+            (0.9, 2, (10, 10, 30, 30)),  # a tank
+            (0.7, 7, (12, 11, 31, 30)),  # the same vehicle again, as an MRAP (IoU ~0.85)
+            (0.8, 8, (28, 12, 48, 32)),  # a truck beside it, overlapping a little (IoU ~0.06)
+            (0.3, 1, (60, 40, 70, 50)),  # below the score threshold
+        ]
+    )
+    labels, dets = to_labels(out, (H, W), overlap_iou=0.3)
+    assert [(d["id"], d["class_id"]) for d in dets] == [(1, 2), (2, 8)]
+    assert set(np.unique(labels).tolist()) == {0, 1, 2}
+    assert (labels == 1).sum() == 400  # the most confident is painted whole
+    # without the suppression the duplicate keeps the sliver the tank does not cover
+    labels, dets = to_labels(out, (H, W), overlap_iou=1.0)
+    assert [d["class_id"] for d in dets] == [2, 8, 7]
+    assert 0 < (labels == 3).sum() < 40
+
+
+def test_masks_whose_boxes_do_not_meet_are_never_compared():
+    out = _output([(0.9, 2, (0, 0, 20, 20)), (0.8, 2, (50, 30, 80, 60))])
+    labels, dets = to_labels(out, (H, W), overlap_iou=0.0)  # even a zero threshold keeps them
+    assert [d["id"] for d in dets] == [1, 2]
