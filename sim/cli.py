@@ -200,12 +200,12 @@ def cmd_slam(a: argparse.Namespace) -> int:
         target_lag=a.target_lag,
         reid_frames=a.reid_frames,
         min_target_px=a.min_target_px,
-        max_target_range_m=a.max_target_range,
         mask_margin_px=a.mask_margin,
         stereo_subpixel=not a.no_subpixel,
         klt_refine=not a.no_klt,
         **({"body_templates": ""} if a.no_body_fit else {}),
         **({"far_depth_m": a.far_depth} if a.far_depth is not None else {}),
+        **({"max_target_range_m": a.max_target_range} if a.max_target_range is not None else {}),
     )
     r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite, feed=a.feed)
     ms = r["timing"]["per_stage_ms"]
@@ -408,9 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument(
         "--max-target-range",
         type=float,
-        default=150.0,
         metavar="M",
-        help="targets farther than this are tracked but not reported (stereo depth errs by metres there; 0: no limit)",
+        help="farther targets are tracked, not reported (default 150: stereo depth errs by metres there; 0: no limit)",
     )
     sl.add_argument(
         "--no-subpixel", action="store_true", help="ablation: SGM's own disparities, not the learned sub-pixel table"

@@ -3,8 +3,8 @@ instance its own tag) plus detections [{"id", "class_id", "score", "box_xyxy"}].
 
 Instances are painted in ascending score, so where masks overlap the most confident one wins;
 tags are 1..N in descending score. A mask that mostly repeats a more confident one (IoU above
-``OVERLAP_IOU``, whatever the class) is dropped first. A weights file (``torch.save`` of {"preset", "state_dict",
-...}) is what `bfm train-seg` writes and what ships in ``assets/models/``.
+``OVERLAP_IOU``, whatever the class) is dropped first. A weights file (``torch.save`` of
+{"preset", "state_dict", ...}) is what `bfm train-seg` writes and what ships in ``assets/models/``.
 """
 
 from __future__ import annotations

@@ -271,8 +271,7 @@ class HeadingSearch:
     so none was kept. The footprint of a parked tank's points over its frames, with the true
     poses, gives the hull's axis within 1 deg on ground-truth depth; on SGM's, within 6 deg on
     default's woodland but 40-80 deg off on convoy's desert, where SGM has depth on 1-10 % of a
-    tank's pixels. A template with the turret as
-    its own part is what is left to try."""
+    tank's pixels. A template with the turret as its own part is what is left to try."""
 
     def __init__(self, n: int = 12, per_frame: int = 4, rounds: int = 2):
         self.spacing = 2 * np.pi / n

@@ -260,10 +260,10 @@ class SlamConfig:
             )
         if not 0 < self.imu_velocity_gain <= 1:
             raise ValueError(f"imu_velocity_gain must be in (0, 1], got {self.imu_velocity_gain}")
-        if self.mode == "static":
-            return SlamConfig(**{**asdict(self), "imu": "off", "use_flow": False, "use_masks": False})
         if self.max_target_range_m < 0:
             raise ValueError(f"max_target_range_m must be >= 0 (0 = no limit), got {self.max_target_range_m}")
+        if self.mode == "static":
+            return SlamConfig(**{**asdict(self), "imu": "off", "use_flow": False, "use_masks": False})
         if self.body_yaws < 1:
             raise ValueError(f"body_yaws must be >= 1, got {self.body_yaws}")
         if self.imu == "tight" and self.backend != "window":
