@@ -88,7 +88,8 @@ def to_labels(
     order = keep[np.argsort(-scores[keep], kind="stable")]
     labels = np.zeros(shape, np.uint16)
     dets = []
-    masks = output["masks"].detach().cpu().numpy()[:, 0] >= mask_thresh if len(order) else None
+    prob = output["masks"].detach().cpu().numpy()[:, 0] if len(order) else None
+    masks = {k: prob[k] >= mask_thresh for k in order}  # only the detections above the score
     boxes = output["boxes"].detach().cpu().numpy()
     classes = output["labels"].detach().cpu().numpy()
     kept: list[int] = []
