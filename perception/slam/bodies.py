@@ -22,6 +22,13 @@ only its cab. This module places the class's whole body instead:
   or a ruin is placed by what is visible. Damped Gauss-Newton steps on the groups' robust means.
   Without a known heading (a parked target) ``HeadingSearch`` screens headings over frames,
   12 around the circle and then 5 around the best, and keeps the best.
+- **Slewing parts** (``SLEWING_CLASSES``: the tank): a parked tank's turret slews, so its gun may
+  point anywhere round the turret's pivot, while the template learned it mostly ahead. For a
+  target tested static, the gun's overhang is swung round the pivot into a disc of the envelope
+  (``BodyTemplate.fanned``): the gun's pixels no longer pull the hull toward the gun's heading.
+  The hull alone is nearly the same after a half turn; the gun's direction in each view
+  (``slew_direction``) tells the front from the back, as a parked tank's gun points into its
+  front half.
 
 Per-frame centre error on GT masks against the centroid model (``--evaluate``, true headings,
 every 3rd frame): with GT depth default 1.41 -> 0.47 m, convoy 0.77 -> 0.13 m, urban 1.41 ->
@@ -72,6 +79,32 @@ SCREEN_ITERATIONS = 6  # per heading hypothesis (with 3 the parked launcher of d
 # SLAM above 10 frames/s
 CELL_VOXELS = 1.5
 PAD_M = 2.5  # the fit's grid leaves room for a start this far off (beyond it: unknown)
+#: classes whose top part slews about the vertical over the body: a tank's turret and gun. What
+#: the template's swept voxels hold beyond the body's length (the gun, at rest ahead) is swung
+#: round the pivot into a disc of the envelope, and the part's direction in each frame
+#: (``slew_direction``) tells the target's front from its back: a parked tank's gun points into
+#: its front half (the simulator slews it about an offset of up to 29 deg). Target RMSE with GT
+#: priors (60 frames; seeds 10 / 11 / 12 and the preset's), before -> the disc alone -> the disc
+#: and the front vote: default 0.89 / 0.95 / 0.51 / 0.35 -> 0.90 / 1.04 / 0.47 / 0.35 -> 0.86 /
+#: 0.42 / 0.49 / 0.36 m, convoy 1.38 / 0.46 / 0.66 / 0.33 -> 1.02 / 1.30 / 0.66 / 0.34 -> 0.91 /
+#: 0.49 / 0.43 / 0.41 m; urban and air-threat (no parked tank) unchanged
+SLEWING_CLASSES = frozenset({2})
+SLEW_VOTE = True  # the gun's direction turns the heading round (False: the disc alone)
+# a direction counts only where this share of its line of samples is seen on the mask beyond the
+# body: with 3 samples, a hull's edge gave default seed 12's tank a wrong vote and a half turn
+SLEW_MIN_SHARE = 0.5
+
+
+@dataclass
+class Slew:
+    """A part that slews about the vertical through (pivot_x, 0) of the target frame: its
+    overhang reaches from r_in to r_out (m) from the pivot at height z (z_range: its voxels')."""
+
+    pivot_x: float
+    z: float
+    z_range: tuple[float, float]
+    r_in: float
+    r_out: float
 
 
 @dataclass
@@ -100,11 +133,52 @@ class BodyTemplate:
                 return (np.unique(np.floor(P / s), axis=0) + 0.5) * s
 
             cache[factor] = BodyTemplate(self.class_id, s, thin(self.points), thin(self.swept))
+            cache[factor].__dict__["slew"] = self.slew
         return cache[factor]
 
     @cached_property
     def radius_m(self) -> float:
         return float(np.linalg.norm(self.envelope, axis=1).max()) if len(self.points) else 0.0
+
+    @cached_property
+    def slew(self) -> Slew | None:
+        """The slewing part of a class in SLEWING_CLASSES, from the swept voxels beyond the
+        body's length (None for other classes or when there are none)."""
+        if self.class_id not in SLEWING_CLASSES or self.swept is None or not len(self.swept) or not len(self.points):
+            return None
+        x0, x1 = float(self.points[:, 0].min()), float(self.points[:, 0].max())
+        S = self.swept
+        over = S[(S[:, 0] > x1 + 1.5 * self.voxel_m) | (S[:, 0] < x0 - 1.5 * self.voxel_m)]
+        if len(over) < 3:
+            return None
+        pivot = 0.5 * (x0 + x1)  # on the body's long axis, halfway along it
+        r = np.hypot(over[:, 0] - pivot, over[:, 1])
+        return Slew(
+            pivot_x=pivot,
+            z=float(np.median(over[:, 2])),
+            z_range=(float(over[:, 2].min()), float(over[:, 2].max())),
+            r_in=float(np.abs(self.points[:, 1]).max()) + self.voxel_m,
+            r_out=float(r.max()),
+        )
+
+    def fanned(self) -> BodyTemplate:
+        """The template with its slewing part's overhang swung round the pivot: a disc of the
+        envelope at the part's height (itself when the class has no slewing part)."""
+        sl = self.slew
+        if sl is None:
+            return self
+        if "_fanned" not in self.__dict__:
+            s = self.voxel_m
+            g = np.arange(-sl.r_out, sl.r_out + s / 2, s)
+            X, Y = np.meshgrid(g + sl.pivot_x, g)
+            disc = np.hypot(X - sl.pivot_x, Y) <= sl.r_out
+            zs = np.arange(sl.z_range[0], sl.z_range[1] + s / 2, s)
+            fan = np.array([[x, y, z] for z in zs for x, y in zip(X[disc], Y[disc], strict=True)])
+            swept = np.unique(np.round(np.vstack([self.swept, fan]) / s - 0.5), axis=0)
+            t = BodyTemplate(self.class_id, s, self.points, (swept + 0.5) * s)
+            t.__dict__["slew"] = sl
+            self.__dict__["_fanned"] = t
+        return self.__dict__["_fanned"]
 
 
 def rot_z(yaw: float) -> np.ndarray:
@@ -271,13 +345,26 @@ class HeadingSearch:
     so none was kept. The footprint of a parked tank's points over its frames, with the true
     poses, gives the hull's axis within 1 deg on ground-truth depth; on SGM's, within 6 deg on
     default's woodland but 40-80 deg off on convoy's desert, where SGM has depth on 1-10 % of a
-    tank's pixels. A template with the turret as its own part is what is left to try."""
+    tank's pixels. Session 9: with the true heading of every parked target (an oracle) the 12
+    ground sequences' mean target RMSE is 0.60 m (seed medians default 0.44, urban 0.40, convoy
+    0.43 m), so the heading is most of what is left. The template had learned the gun only
+    ahead; swung round the pivot (``BodyTemplate.fanned``), with the gun's direction telling
+    front from back, the mean is 0.73 m. Tried and not kept: the gun's overhang aimed at the
+    direction ``slew_direction`` found in each frame instead of the disc (0.82 m: every heading
+    then explains the gun), 4 and 8 rounds with the disc (0.76, 0.79 m). What remains: a hull's
+    axis 30-60 deg off (default seed 10, convoy seed 10) and targets hidden by walls but for
+    100-300 pixels (urban), whose stereo depth is metres short."""
 
     def __init__(self, n: int = 12, per_frame: int = 4, rounds: int = 2):
         self.spacing = 2 * np.pi / n
         self.per_frame, self.rounds = per_frame, rounds
         self.fine = False
+        self.front = np.zeros(2)  # evidence-weighted sum of the slewing part's world directions
         self._start(np.array(heading_yaws(n)))
+
+    def add_front(self, yaw: float, weight: float) -> None:
+        """One view's direction (world yaw) of the slewing part (``slew_direction``)."""
+        self.front += weight * np.array([np.cos(yaw), np.sin(yaw)])
 
     def _start(self, yaws: np.ndarray) -> None:
         self.yaws = yaws
@@ -305,8 +392,13 @@ class HeadingSearch:
 
     @property
     def best(self) -> float:
+        """The heading of the lowest mean cost, turned half round when the slewing part's
+        directions so far point behind it."""
         mean = np.where(self.count > 0, self.sum / np.maximum(self.count, 1), np.inf)
-        return float(self.yaws[int(np.argmin(mean))]) if np.isfinite(mean).any() else float(self.yaws[0])
+        yaw = float(self.yaws[int(np.argmin(mean))]) if np.isfinite(mean).any() else float(self.yaws[0])
+        if self.front @ np.array([np.cos(yaw), np.sin(yaw)]) < 0:
+            yaw = float((yaw + np.pi) % (2 * np.pi))
+        return yaw
 
 
 def _huber_w(r: np.ndarray, k: float) -> np.ndarray:
@@ -459,6 +551,53 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
     return BodyFit(c, float(yaw), float(cost), done)
 
 
+def slew_direction(
+    tpl: BodyTemplate, fit: BodyFit, mask: np.ndarray, depth: np.ndarray, K: np.ndarray, T_w_c: np.ndarray, n: int = 36
+) -> tuple[float, float] | None:
+    """The world yaw (rad) of the template's slewing part in this view, and its evidence, or None
+    (no slewing part, or no direction with evidence). The part is sought along ``n`` directions
+    round the pivot of ``fit`` (its centre and heading; a body fitted the wrong way round still
+    puts the pivot in place), each a line of samples at the part's height from r_in to r_out. A
+    sample counts +1 where it falls on the mask beyond the body's own image, -1 where the camera
+    sees past it to something farther; where the body or an occluder hides it, it says nothing."""
+    sl = tpl.slew
+    if sl is None:
+        return None
+    H, W = mask.shape
+    f = float(K[0, 0])
+    Rz = rot_z(fit.yaw)
+    # the body's own image: its voxels, each a disc of its size
+    u, v, z = _project(tpl.points @ Rz.T + fit.centre, K, T_w_c)
+    ok = np.isfinite(u) & (z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    if not ok.any():
+        return None
+    body = np.zeros((H, W), np.uint8)
+    body[v[ok].astype(int), u[ok].astype(int)] = 1
+    r_px = max(1, int(np.ceil(f * tpl.voxel_m / float(np.median(z[ok])))))
+    body = cv2.dilate(body, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_px + 1,) * 2)).astype(bool)
+    near = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)  # a 2 px gun
+    step = max(2.0 * float(np.median(z[ok])) / f, 0.05)
+    r = np.arange(sl.r_in, sl.r_out, step)
+    phi = 2 * np.pi * np.arange(n) / n
+    P = np.stack(
+        [sl.pivot_x + np.outer(np.cos(phi), r), np.outer(np.sin(phi), r), np.full((n, len(r)), sl.z)], axis=-1
+    ).reshape(-1, 3)
+    u, v, z = _project(P @ Rz.T + fit.centre, K, T_w_c)
+    inside = np.isfinite(u) & (z > 0.1) & (u >= 0) & (u < W - 0.5) & (v >= 0) & (v < H - 0.5)
+    score = np.zeros(len(P))
+    ui, vi = np.round(u[inside]).astype(int), np.round(v[inside]).astype(int)
+    seen = ~body[vi, ui]
+    d = depth[vi, ui]
+    on = seen & near[vi, ui]
+    past = seen & ~near[vi, ui] & (d > 0) & (d > z[inside] + CARVE_MARGIN_M)
+    score[np.flatnonzero(inside)] = on.astype(float) - past
+    per = score.reshape(n, len(r)).sum(1)
+    k = int(np.argmax(per))
+    if per[k] < max(3.0, SLEW_MIN_SHARE * len(r)):  # at least this share of the line seen on the mask
+        return None
+    return float(fit.yaw + phi[k]), float(per[k])
+
+
 def fit_body(
     tpl: BodyTemplate,
     mask: np.ndarray,
@@ -469,11 +608,14 @@ def fit_body(
     yaws: list[float] | tuple[float, ...],
     iters: int = 12,
     search: HeadingSearch | None = None,
+    slewing: bool = False,
 ) -> BodyFit | None:
     """The centre of the class's body that best explains the mask and its depth, starting at c0
     (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells.
     With ``search`` (a target whose heading is unknown) some of its headings are screened instead
     and their costs added to it; the fit goes on from the heading of the lowest mean cost so far."""
+    if slewing:
+        tpl = tpl.fanned()
     scene = _Scene(mask, depth, K, T_w_c, tpl.radius_m, tpl.voxel_m * CELL_VOXELS)
     tpl = tpl.coarse(CELL_VOXELS)
     if not scene.ok or not len(tpl.points):
@@ -482,7 +624,16 @@ def fit_body(
         idx = search.take()
         screened = [_fit_at(scene, tpl, c0, search.yaws[i], SCREEN_ITERATIONS) for i in idx]
         search.add(idx, np.array([f.cost for f in screened]))
-        return _fit_at(scene, tpl, c0, search.best, iters)
+        fit = _fit_at(scene, tpl, c0, search.best, iters)
+        front = slew_direction(tpl, fit, mask, depth, K, T_w_c) if slewing and SLEW_VOTE else None
+        if front is not None:
+            search.add_front(*front)
+            yaw = search.best
+            if abs(np.angle(np.exp(1j * (yaw - fit.yaw)))) > 1e-6:  # turned round: about the pivot
+                arm = np.array([tpl.slew.pivot_x, 0.0, 0.0])
+                c = fit.centre + rot_z(fit.yaw) @ arm - rot_z(yaw) @ arm
+                fit = _fit_at(scene, tpl, c, yaw, iters)
+        return fit
     if len(yaws) == 1:
         return _fit_at(scene, tpl, c0, yaws[0], iters)
     # a few iterations per heading pick one; that fit then runs to the end

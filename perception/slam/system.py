@@ -767,7 +767,7 @@ class DynamicSLAM:
             sigma = position_sigma_m(dist, self.K[0, 0], self.meta.baseline_m, disparity_sigma_px=dsig)
             cov = None
             tb = self._tic()
-            fit = self._body(track, masks[tag], depth, c, vel)
+            fit = self._body(track, masks[tag], depth, c, vel, static=bool(tests) and not any(tests[-3:]))
             self._body_ms += 1000 * (time.perf_counter() - tb)
             if fit is not None:
                 c = fit
@@ -799,7 +799,7 @@ class DynamicSLAM:
             for row, x in self.smoother.end(gone):
                 self.rows.f[row] = x
 
-    def _body(self, track, mask: np.ndarray, depth: np.ndarray, c: np.ndarray, vel: np.ndarray | None):
+    def _body(self, track, mask: np.ndarray, depth: np.ndarray, c: np.ndarray, vel: np.ndarray | None, static=False):
         """The centre of the track's class body fitted to its mask (bodies.py), or None (no
         template, too small a mask, or a fit that wandered off). The heading: a moving target's
         velocity (vehicles and aircraft alike head where they go; a target that stops keeps it);
@@ -811,6 +811,7 @@ class DynamicSLAM:
         search = None
         if vel is not None and np.hypot(vel[0], vel[1]) >= 1.0:
             track.yaw = float(np.arctan2(vel[1], vel[0]))
+            track.heading = None  # it drives: it heads where it goes, and its turret is fixed
         elif track.yaw is None:
             if track.heading is None:
                 track.heading = HeadingSearch(self.cfg.body_yaws)
@@ -823,7 +824,15 @@ class DynamicSLAM:
         if track.filter is not None and track.hits >= self.cfg.min_hits:
             start = track.filter.predict(self._t_s)[1][:3]
         fit = fit_body(
-            tpl, mask, depth, self.K, self.X[-1], start, (track.yaw,) if search is None else (), search=search
+            tpl,
+            mask,
+            depth,
+            self.K,
+            self.X[-1],
+            start,
+            (track.yaw,) if search is None else (),
+            search=search,
+            slewing=static and track.heading is not None,  # parked, never seen moving: a turret slews
         )
         # the centroid of a target cut by the image border is metres off: there the fit is
         # checked against its start (the track's prediction) instead

@@ -10,6 +10,8 @@ import pytest
 
 from perception.slam.bodies import (
     CELL_VOXELS,
+    SLEWING_CLASSES,
+    BodyFit,
     BodyTemplate,
     HeadingSearch,
     fit_body,
@@ -18,6 +20,7 @@ from perception.slam.bodies import (
     load_templates,
     rot_z,
     save_templates,
+    slew_direction,
 )
 
 W, H, F = 200, 150, 200.0
@@ -217,3 +220,93 @@ def test_learned_template_fits_a_new_view(tmp_path):
 def test_missing_template_file_gives_no_templates(tmp_path):
     assert load_templates(tmp_path / "absent.json") == {}
     assert load_templates(None) == {}
+
+
+# ------------------------------------------------------------------ a tank: a hull and a gun that slews
+TANK = min(SLEWING_CLASSES)
+GUN_Z = HALF[2] + 0.1  # the gun's axis, just above the hull's top
+GUN_R = (1.0, 5.0)  # it reaches from 1 m to 5 m from the pivot (the hull's middle)
+
+
+def _gun_box(centre, yaw, gun_yaw):
+    """The gun as a thin box pointing gun_yaw (world) from the pivot of a hull at centre."""
+    mid = 0.5 * (GUN_R[0] + GUN_R[1])
+    c = np.asarray(centre, float) + rot_z(gun_yaw) @ np.array([mid, 0.0, 0.0]) + np.array([0.0, 0.0, GUN_Z])
+    return (c, gun_yaw, np.array([0.5 * (GUN_R[1] - GUN_R[0]), 0.1, 0.1]))
+
+
+def _tank_template() -> BodyTemplate:
+    """The hull's surface voxels; the gun at rest (ahead) only swept, as learning leaves it."""
+    hull = _template()
+    x = np.arange(GUN_R[0], GUN_R[1], VOXEL) + VOXEL / 2
+    gun = np.array([[xi, y, GUN_Z + dz] for xi in x for y in (-0.05, 0.05) for dz in (-0.05, 0.05)])
+    return BodyTemplate(TANK, VOXEL, hull.points, gun)
+
+
+def _tank_view(yaw, gun_rel, cam=(0.0, 0.0, 6.0)):
+    T = _camera(pos=cam)
+    depth, which = _boxes_depth(T, [(CENTRE, yaw, HALF), _gun_box(CENTRE, yaw, yaw + gun_rel)])
+    return which >= 0, depth, T
+
+
+def test_a_tanks_slewing_part_is_its_guns_overhang():
+    tpl = _tank_template()
+    sl = tpl.slew
+    assert sl is not None
+    assert abs(sl.pivot_x) < VOXEL  # the hull's middle
+    assert abs(sl.z - GUN_Z) < VOXEL
+    assert abs(sl.r_out - GUN_R[1]) < VOXEL
+    # the envelope gets a disc at the gun's height: the gun may point anywhere round the pivot
+    fan = tpl.fanned()
+    ring = fan.swept[np.abs(fan.swept[:, 2] - GUN_Z) < VOXEL]
+    r = np.hypot(ring[:, 0] - sl.pivot_x, ring[:, 1])
+    ang = np.arctan2(ring[:, 1], ring[:, 0] - sl.pivot_x)
+    outer = r > 0.8 * GUN_R[1]
+    assert np.histogram(ang[outer], bins=8, range=(-np.pi, np.pi))[0].min() > 10
+    assert r.max() < GUN_R[1] + VOXEL
+    # other classes have none
+    assert BodyTemplate(1, VOXEL, tpl.points, tpl.swept).slew is None
+    assert BodyTemplate(1, VOXEL, tpl.points, tpl.swept).fanned().swept is tpl.swept
+
+
+@pytest.mark.parametrize("gun_rel", [0.9, -1.4])  # well out to the side (ahead, most is over the hull)
+def test_the_guns_direction_is_found_whichever_way_the_hull_is_fitted(gun_rel):
+    yaw = 0.6
+    mask, depth, T = _tank_view(yaw, gun_rel)
+    tpl = _tank_template()
+    right = slew_direction(tpl, BodyFit(CENTRE, yaw, 0.0, 0), mask, depth, K, T)
+    # a hull fitted the wrong way round sits in the same place: the pivot stays put
+    turned = slew_direction(tpl, BodyFit(CENTRE, yaw + np.pi, 0.0, 0), mask, depth, K, T)
+    for found in (right, turned):
+        assert found is not None
+        assert abs(np.angle(np.exp(1j * (found[0] - (yaw + gun_rel))))) < np.radians(15), np.degrees(found[0])
+    # no gun beyond the hull, no direction
+    plain, pdepth, _ = _view(CENTRE, yaw)
+    assert slew_direction(tpl, BodyFit(CENTRE, yaw, 0.0, 0), plain, pdepth, K, T) is None
+
+
+@pytest.mark.parametrize("yaw", [0.6, 0.6 + np.pi])
+def test_the_gun_tells_a_parked_tanks_front_from_its_back(yaw):
+    # the hull is a box, the same after a half turn: only the gun (pointing into the front half)
+    # tells the two headings apart. Both must come out right
+    search = HeadingSearch(12, per_frame=4, rounds=2)
+    tpl = _tank_template()
+    frames = 0
+    while not search.done:
+        mask, depth, T = _tank_view(yaw, 0.5, cam=(0.0, -0.3 * frames, 6.0))
+        fit = fit_body(tpl, mask, depth, K, T, START, (), search=search, slewing=True)
+        assert fit is not None
+        frames += 1
+        assert frames < 20
+    assert abs(np.angle(np.exp(1j * (search.best - yaw)))) <= np.radians(15), np.degrees(search.best)
+    assert np.linalg.norm(fit.centre - CENTRE) < 2 * CELL_M
+
+
+def test_a_heading_search_turns_round_when_the_front_points_behind():
+    search = HeadingSearch(12)
+    search.add(np.arange(12), np.where(np.arange(12) == 2, 0.1, 1.0))  # lowest cost at 60 deg
+    assert abs(search.best - np.radians(60)) < 1e-9
+    search.add_front(np.radians(60 + 150), 5.0)  # the gun points 150 deg off: behind
+    assert abs(search.best - np.radians(240)) < 1e-9
+    search.add_front(np.radians(60 + 30), 20.0)  # more evidence it is in front after all
+    assert abs(search.best - np.radians(60)) < 1e-9
