@@ -85,8 +85,8 @@ PAD_M = 2.5  # the fit's grid leaves room for a start this far off (beyond it: u
 #: (``slew_direction``) tells the target's front from its back: a parked tank's gun points into
 #: its front half (the simulator slews it about an offset of up to 29 deg). Target RMSE with GT
 #: priors (60 frames; seeds 10 / 11 / 12 and the preset's), before -> the disc alone -> the disc
-#: and the front vote: default 0.89 / 0.95 / 0.51 / 0.35 -> 0.90 / 1.04 / 0.47 / 0.35 -> 0.86 /
-#: 0.42 / 0.49 / 0.36 m, convoy 1.38 / 0.46 / 0.66 / 0.33 -> 1.02 / 1.30 / 0.66 / 0.34 -> 0.91 /
+#: and the front vote: default 0.89 / 0.95 / 0.51 / 0.35 -> 0.84 / 0.43 / 0.49 / 0.36 -> 0.86 /
+#: 0.42 / 0.49 / 0.36 m, convoy 1.38 / 0.46 / 0.66 / 0.33 -> 1.51 / 1.30 / 0.36 / 0.41 -> 0.91 /
 #: 0.49 / 0.43 / 0.41 m; urban and air-threat (no parked tank) unchanged
 SLEWING_CLASSES = frozenset({2})
 SLEW_VOTE = True  # the gun's direction turns the heading round (False: the disc alone)
