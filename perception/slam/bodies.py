@@ -720,14 +720,15 @@ def evaluate_fits(
                 e1 = e0
                 tpl = templates.get(c_id)
                 if tpl is not None:
+                    parked = not bool(obj["moving"][k])  # a parked tank's turret slews
                     if heading == "gt":
-                        fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (yaw,))
+                        fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (yaw,), slewing=parked)
                     else:  # as SLAM does for a parked target: screened over frames, then kept
                         hs = searches.setdefault(iid, HeadingSearch(yaw_hypotheses))
                         if hs.done:
-                            fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (hs.best,))
+                            fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (hs.best,), slewing=parked)
                         else:
-                            fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (), search=hs)
+                            fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (), search=hs, slewing=parked)
                     if fit is not None:
                         e1 = float(np.linalg.norm(fit.centre - P))
                 per.setdefault(c_id, []).append((e0, e1))
