@@ -1,6 +1,8 @@
 """Inference: an RGB frame -> the paper's output (a uint16 label image, 0 = background, each
 instance its own tag) plus detections [{"id", "class_id", "score", "box_xyxy"}].
 
+A detection's score is its class score times its mask's quality, the mean mask probability over
+the pixels it keeps (``MASK_RESCORE``; the class score alone decides which detections are kept).
 Instances are painted in ascending score, so where masks overlap the most confident one wins;
 tags are 1..N in descending score. A mask that mostly repeats a more confident one (IoU above
 ``OVERLAP_IOU``, whatever the class) is dropped first. A weights file (``torch.save`` of
@@ -24,6 +26,13 @@ from perception.segmentation.model import build_model, get_preset
 # 0.3: mAP 0.258 -> 0.266, mAP@.5 0.500 -> 0.516, precision 0.497 -> 0.762, type accuracy and
 # mIoU unchanged (0.770, 0.775)
 OVERLAP_IOU = 0.3
+# a detection's score times its mask's mean probability over the pixels it keeps (the idea of Mask
+# Scoring R-CNN, without its learned head): the class score says what it is, not how well its
+# mask fits, and COCO's mAP ranks by the score. Validation split of train-v3, 100 frames, the
+# 11600-step model, class score -> rescored: segm mAP 0.298 -> 0.319, mAP@.5 0.550 -> 0.577, type
+# accuracy 0.856 -> 0.854, mIoU 0.776, recall 0.706 -> 0.708 (a throwaway script); the square
+# root of the mask quality gave 0.313
+MASK_RESCORE = True
 
 
 def default_device() -> str:
@@ -79,17 +88,23 @@ def to_labels(
     score_thresh: float = 0.5,
     mask_thresh: float = 0.5,
     overlap_iou: float = OVERLAP_IOU,
+    rescore: bool = MASK_RESCORE,
 ):
-    """(uint16 label image, detections) from one torchvision Mask R-CNN output dict. A detection
-    whose mask overlaps a more confident one's by more than ``overlap_iou`` (mask IoU, any class)
-    is dropped; 1 keeps every detection."""
-    scores = output["scores"].detach().cpu().numpy()
+    """(uint16 label image, detections) from one torchvision Mask R-CNN output dict. Detections
+    with a class score of at least ``score_thresh`` are kept, scored (``rescore``: times their
+    mask's mean probability) and ranked. A detection whose mask overlaps a more confident one's by
+    more than ``overlap_iou`` (mask IoU, any class) is dropped; 1 keeps every detection."""
+    scores = output["scores"].detach().cpu().numpy().astype(np.float64)
     keep = np.flatnonzero(scores >= score_thresh)
-    order = keep[np.argsort(-scores[keep], kind="stable")]
     labels = np.zeros(shape, np.uint16)
     dets = []
-    prob = output["masks"].detach().cpu().numpy()[:, 0] if len(order) else None
-    masks = {k: prob[k] >= mask_thresh for k in order}  # only the detections above the score
+    prob = output["masks"].detach().cpu().numpy()[:, 0] if len(keep) else None
+    masks = {k: prob[k] >= mask_thresh for k in keep}  # only the detections above the score
+    if rescore:
+        scores = scores.copy()
+        for k in keep:
+            scores[k] *= float(prob[k][masks[k]].mean()) if masks[k].any() else 0.0
+    order = keep[np.argsort(-scores[keep], kind="stable")]
     boxes = output["boxes"].detach().cpu().numpy()
     classes = output["labels"].detach().cpu().numpy()
     kept: list[int] = []
@@ -127,6 +142,7 @@ class Segmenter:
         score_thresh: float = 0.5,
         mask_thresh: float = 0.5,
         overlap_iou: float = OVERLAP_IOU,
+        rescore: bool = MASK_RESCORE,
     ):
         if model is None:
             model, self.info = load_weights(weights, device)
@@ -137,6 +153,7 @@ class Segmenter:
         self.score_thresh = score_thresh
         self.mask_thresh = mask_thresh
         self.overlap_iou = overlap_iou
+        self.rescore = rescore
 
     def __call__(self, rgb: np.ndarray):
         import torch
@@ -148,4 +165,4 @@ class Segmenter:
             out = self.model([x])[0]
         if was_training:
             self.model.train()
-        return to_labels(out, rgb.shape[:2], self.score_thresh, self.mask_thresh, self.overlap_iou)
+        return to_labels(out, rgb.shape[:2], self.score_thresh, self.mask_thresh, self.overlap_iou, self.rescore)

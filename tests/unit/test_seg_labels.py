@@ -8,11 +8,12 @@ from perception.segmentation.infer import to_labels
 H, W = 60, 80
 
 
-def _output(dets):
-    """A torchvision-style output dict from [(score, class, (x0, y0, x1, y1) of a box mask)]."""
+def _output(dets, prob=None):
+    """A torchvision-style output dict from [(score, class, (x0, y0, x1, y1) of a box mask)], each
+    mask of probability 0.9 inside its box (or prob[i])."""
     masks = torch.zeros((len(dets), 1, H, W))
     for i, (_, _, (x0, y0, x1, y1)) in enumerate(dets):
-        masks[i, 0, y0:y1, x0:x1] = 0.9
+        masks[i, 0, y0:y1, x0:x1] = 0.9 if prob is None else prob[i]
     return {
         "scores": torch.tensor([d[0] for d in dets]),
         "labels": torch.tensor([d[1] for d in dets]),
@@ -44,3 +45,20 @@ def test_masks_whose_boxes_do_not_meet_are_never_compared():
     out = _output([(0.9, 2, (0, 0, 20, 20)), (0.8, 2, (50, 30, 80, 60))])
     labels, dets = to_labels(out, (H, W), overlap_iou=0.0)  # even a zero threshold keeps them
     assert [d["id"] for d in dets] == [1, 2]
+
+
+def test_scores_are_ranked_by_mask_quality_too():
+    # the higher class score has the vaguer mask (0.55 against 0.95): rescored, 0.9 * 0.55 = 0.495
+    # falls below 0.7 * 0.95 = 0.665, and it is the duplicate that goes
+    out = _output([(0.9, 2, (10, 10, 30, 30)), (0.7, 7, (12, 11, 31, 30))], prob=[0.55, 0.95])
+    labels, dets = to_labels(out, (H, W), overlap_iou=0.3)
+    assert [(d["id"], d["class_id"]) for d in dets] == [(1, 7)]
+    assert abs(dets[0]["score"] - 0.7 * 0.95) < 1e-6
+    # the class score alone: as before
+    labels, dets = to_labels(out, (H, W), overlap_iou=0.3, rescore=False)
+    assert [(d["id"], d["class_id"], round(d["score"], 6)) for d in dets] == [(1, 2, 0.9)]
+    # the class score decides what is kept: 0.45 goes however good its mask, 0.6 stays at 0.6 * 0.6
+    out = _output([(0.45, 2, (10, 10, 30, 30)), (0.6, 8, (50, 30, 70, 50))], prob=[0.99, 0.6])
+    labels, dets = to_labels(out, (H, W))
+    assert [d["class_id"] for d in dets] == [8]
+    assert abs(dets[0]["score"] - 0.36) < 1e-6
