@@ -14,7 +14,7 @@ import json
 import platform
 from pathlib import Path
 
-from perception.segmentation.infer import OVERLAP_IOU
+from perception.segmentation.infer import MASK_RESCORE, OVERLAP_IOU
 
 
 def _dataset_command(data: Path | None, fallback: str) -> str:
@@ -93,8 +93,10 @@ def card(run: Path, scores: Path, weights: Path, data: Path | None = None, previ
         "",
         f"Frames scored: {seg.get('frames_scored')}, GT instances: {seg.get('gt_instances')}; "
         f"inference {sc.get('timing_ms_per_frame', {}).get('segmentation', float('nan')):.0f} ms per 640x480 frame "
-        f"({sc.get('machine')}). Scored as `bfm priors` runs the model: detections of score >= 0.5, and one "
-        f"whose mask overlaps a more confident one's by more than IoU {OVERLAP_IOU} dropped (any class).",
+        f"({sc.get('machine')}). Scored as `bfm priors` runs the model: detections of class score >= 0.5"
+        + (", ranked by their class score times their mask's mean probability" if MASK_RESCORE else "")
+        + f", and one whose mask overlaps a more confident one's by more than IoU {OVERLAP_IOU} dropped "
+        "(any class).",
         "",
         "Per class: "
         + ", ".join(
