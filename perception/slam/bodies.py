@@ -351,7 +351,10 @@ class HeadingSearch:
     ahead; swung round the pivot (``BodyTemplate.fanned``), with the gun's direction telling
     front from back, the mean is 0.73 m. Tried and not kept: the gun's overhang aimed at the
     direction ``slew_direction`` found in each frame instead of the disc (0.82 m: every heading
-    then explains the gun), 4 and 8 rounds with the disc (0.76, 0.79 m). What remains: a hull's
+    then explains the gun), 4 and 8 rounds with the disc (0.76, 0.79 m), all 12 headings screened
+    in the same frames for 2 or 6 rounds (0.80, 0.81 m), the depth term of the cost weighted 2, 0.5
+    or 0.25 (0.76, 0.70, 0.80 m; 0.5 put default seed 10's tank right and convoy seed 11's and the
+    preset default's off). What remains: a hull's
     axis 30-60 deg off (default seed 10, convoy seed 10) and targets hidden by walls but for
     100-300 pixels (urban), whose stereo depth is metres short."""
 
