@@ -799,12 +799,15 @@ class DynamicSLAM:
             for row, x in self.smoother.end(gone):
                 self.rows.f[row] = x
 
-    def _body(self, track, mask: np.ndarray, depth: np.ndarray, c: np.ndarray, vel: np.ndarray | None, static=False):
+    def _body(
+        self, track, mask: np.ndarray, depth: np.ndarray, c: np.ndarray, vel: np.ndarray | None, static: bool = False
+    ):
         """The centre of the track's class body fitted to its mask (bodies.py), or None (no
         template, too small a mask, or a fit that wandered off). The heading: a moving target's
         velocity (vehicles and aircraft alike head where they go; a target that stops keeps it);
         for one never seen moving, ``body_yaws`` headings screened over its first frames
-        (bodies.HeadingSearch), then the best of them."""
+        (bodies.HeadingSearch), then the best of them. ``static``: the target's last moving tests
+        said it stands still (a parked tank's turret may then slew)."""
         tpl = self.templates.get(track.class_id)
         if tpl is None:
             return None
