@@ -173,7 +173,8 @@ class BodyTemplate:
             X, Y = np.meshgrid(g + sl.pivot_x, g)
             disc = np.hypot(X - sl.pivot_x, Y) <= sl.r_out
             zs = np.arange(sl.z_range[0], sl.z_range[1] + s / 2, s)
-            fan = np.array([[x, y, z] for z in zs for x, y in zip(X[disc], Y[disc], strict=True)])
+            n = int(disc.sum())
+            fan = np.column_stack([np.tile(X[disc], len(zs)), np.tile(Y[disc], len(zs)), np.repeat(zs, n)])
             swept = np.unique(np.round(np.vstack([self.swept, fan]) / s - 0.5), axis=0)
             t = BodyTemplate(self.class_id, s, self.points, (swept + 0.5) * s)
             t.__dict__["slew"] = sl
@@ -576,10 +577,11 @@ def slew_direction(
         return None
     body = np.zeros((H, W), np.uint8)
     body[v[ok].astype(int), u[ok].astype(int)] = 1
-    r_px = max(1, int(np.ceil(f * tpl.voxel_m / float(np.median(z[ok])))))
+    zmed = float(np.median(z[ok]))
+    r_px = max(1, int(np.ceil(f * tpl.voxel_m / zmed)))
     body = cv2.dilate(body, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_px + 1,) * 2)).astype(bool)
     near = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)  # a 2 px gun
-    step = max(2.0 * float(np.median(z[ok])) / f, 0.05)
+    step = max(2.0 * zmed / f, 0.05)  # a sample every 2 px
     r = np.arange(sl.r_in, sl.r_out, step)
     phi = 2 * np.pi * np.arange(n) / n
     P = np.stack(
@@ -616,7 +618,10 @@ def fit_body(
     """The centre of the class's body that best explains the mask and its depth, starting at c0
     (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells.
     With ``search`` (a target whose heading is unknown) some of its headings are screened instead
-    and their costs added to it; the fit goes on from the heading of the lowest mean cost so far."""
+    and their costs added to it; the fit goes on from the heading of the lowest mean cost so far.
+    ``slewing`` (a parked target): the class's slewing part may point anywhere round its pivot
+    (``BodyTemplate.fanned``), and while searching, its direction turns the heading round when it
+    points behind (``slew_direction``)."""
     if slewing:
         tpl = tpl.fanned()
     scene = _Scene(mask, depth, K, T_w_c, tpl.radius_m, tpl.voxel_m * CELL_VOXELS)
