@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from perception.stereo.refine import sample_at
 from sim.geometry import make_T, so3_exp, so3_log
 
 BORDER = -1  # the tag of a keypoint next to a mask (extract's margin_px): neither background nor target
@@ -97,34 +98,96 @@ def flow_matches(prev: Features, cur: Features, flow: np.ndarray, radius: float 
     return idx, uv, cur_idx
 
 
+def flow_jacobian(flow: np.ndarray, uv: np.ndarray, step_px: float = 2.0) -> np.ndarray:
+    """(N, 2, 2) Jacobian d flow_i / d x_j of a dense flow at uv (N, 2), central differences."""
+    du = (sample_flow(flow, uv + [step_px, 0]) - sample_flow(flow, uv - [step_px, 0])) / (2 * step_px)
+    dv = (sample_flow(flow, uv + [0, step_px]) - sample_flow(flow, uv - [0, step_px])) / (2 * step_px)
+    return np.stack([du, dv], axis=2)
+
+
 def klt_refine(
-    prev_gray: np.ndarray, cur_gray: np.ndarray, uv0: np.ndarray, uv1: np.ndarray, win_px: int = 9, max_px: float = 1.5
+    prev_gray: np.ndarray,
+    cur_gray: np.ndarray,
+    uv0: np.ndarray,
+    uv1: np.ndarray,
+    win_px: int = 9,
+    max_px: float = 1.5,
+    warp: np.ndarray | None = None,
 ) -> np.ndarray:
     """uv1 (N, 2), the positions in the current image of the points uv0 of the previous one,
     moved to where Lucas-Kanade on a win_px window (one level, started at uv1) puts them. A dense
     flow is smooth by design and shrinks the motion of a textured point; DIS flow left the
     trajectory of the CI gate's `default` (30 frames) 0.37 % short. A point whose LK fails or
-    moves more than max_px keeps uv1."""
+    moves more than max_px keeps uv1.
+
+    ``warp`` (N, 2, 2): the local affine map of each point's neighbourhood from the previous
+    image into the current one (I + the flow's Jacobian, ``flow_jacobian``); the window is
+    compared through it. A patch grows as the camera nears it, and a translation-only match
+    follows the texture outwards: on convoy, OpenCV's LK put background keypoints 0.019 px
+    (median) beyond their true motion of ~5.6 px, its trajectory 0.2-0.5 % long; through the warp
+    0.011 px, and the median error 0.156 -> 0.131 px (a throwaway script against the
+    ground-truth flow)."""
     if len(uv0) == 0:
         return uv1
-    p0 = uv0.astype(np.float32).reshape(-1, 1, 2)
-    p1 = uv1.astype(np.float32).reshape(-1, 1, 2).copy()
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
-    out, st, _ = cv2.calcOpticalFlowPyrLK(
-        prev_gray,
-        cur_gray,
-        p0,
-        p1,
-        winSize=(win_px, win_px),
-        maxLevel=0,
-        flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-        criteria=crit,
-    )
-    out = out.reshape(-1, 2).astype(np.float64)
-    ok = (st.ravel() == 1) & np.all(np.isfinite(out), 1) & (np.linalg.norm(out - uv1, axis=1) < max_px)
+    if warp is not None:
+        out, ok = _warped_lk(prev_gray, cur_gray, uv0, uv1, warp, win_px // 2)
+    else:
+        p0 = uv0.astype(np.float32).reshape(-1, 1, 2)
+        p1 = uv1.astype(np.float32).reshape(-1, 1, 2).copy()
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
+        out, st, _ = cv2.calcOpticalFlowPyrLK(
+            prev_gray,
+            cur_gray,
+            p0,
+            p1,
+            winSize=(win_px, win_px),
+            maxLevel=0,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+            criteria=crit,
+        )
+        out = out.reshape(-1, 2).astype(np.float64)
+        ok = st.ravel() == 1
+    ok = ok & np.all(np.isfinite(out), 1) & (np.linalg.norm(out - uv1, axis=1) < max_px)
     res = uv1.astype(np.float64).copy()
     res[ok] = out[ok]
     return res
+
+
+def _warped_lk(
+    prev_gray: np.ndarray,
+    cur_gray: np.ndarray,
+    uv0: np.ndarray,
+    uv1: np.ndarray,
+    warp: np.ndarray,
+    radius: int,
+    iters: int = 10,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton on each point's translation, the (2 radius + 1)^2 window of the previous image
+    at uv0 against the current image at uv1 + warp (offsets). Returns (uv (N, 2), converged)."""
+    I0 = prev_gray.astype(np.float32)
+    I1 = cur_gray.astype(np.float32)
+    gx = cv2.Sobel(I1, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(I1, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    a = np.arange(-radius, radius + 1, dtype=np.float64)
+    off = np.stack([g.ravel() for g in np.meshgrid(a, a)], 1)  # (M, 2) window offsets (x, y)
+    ref = sample_at(I0, uv0[:, :1] + off[None, :, 0], uv0[:, 1:] + off[None, :, 1])
+    woff = np.einsum("nij,mj->nmi", warp, off)  # (N, M, 2)
+    p = uv1.astype(np.float64).copy()
+    ok = np.ones(len(p), bool)
+    for _ in range(iters):
+        x, y = p[:, :1] + woff[..., 0], p[:, 1:] + woff[..., 1]
+        e = sample_at(I1, x, y) - ref
+        jx, jy = sample_at(gx, x, y), sample_at(gy, x, y)
+        hxx, hxy, hyy = (jx * jx).sum(1), (jx * jy).sum(1), (jy * jy).sum(1)
+        bx, by = -(jx * e).sum(1), -(jy * e).sum(1)
+        det = hxx * hyy - hxy**2
+        ok = det > 1e-6
+        safe = np.where(ok, det, 1.0)
+        step = np.where(ok[:, None], np.column_stack([hyy * bx - hxy * by, hxx * by - hxy * bx]) / safe[:, None], 0.0)
+        p += step
+        if np.abs(step).max() < 1e-3:
+            break
+    return p, ok
 
 
 def descriptor_matches(prev: Features, cur: Features, ratio: float = 0.8):
@@ -150,9 +213,15 @@ def pnp(
     reproj_px: float = 2.0,
     iters: int = 200,
     seed: int = 0,
+    inlier_sigmas: float = 0.0,
+    min_inlier_px: float = 0.05,
 ):
     """T (4x4, maps P's frame into the camera) and inlier mask from 3D points P (N, 3) and their
-    pixels uv (N, 2): RANSAC on P3P, then LM refinement on the inliers."""
+    pixels uv (N, 2): RANSAC on P3P, then LM refinement on the inliers. With ``inlier_sigmas``
+    the inliers are then those within that many robust sigmas of the fit (1.4826 times the median
+    residual, at least ``min_inlier_px``), and LM runs again on them: points whose depth or match
+    errs by a few tenths of a pixel (a keypoint on a silhouette, whose depth is the one side's
+    and whose motion the other's) are well inside the RANSAC threshold and bias the motion."""
     if len(P) < 6:
         return None, np.zeros(len(P), bool)
     cv2.setRNGSeed(seed)
@@ -179,6 +248,12 @@ def pnp(
     T = make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
     T = refine_lm(K, P[mask], uv[mask], T)
     err = reprojection_errors(K, P, uv, T)
+    if inlier_sigmas > 0:
+        tau = min(max(inlier_sigmas * 1.4826 * float(np.median(err[mask])), min_inlier_px), reproj_px)
+        tight = err < tau
+        if tight.sum() >= 12:
+            T = refine_lm(K, P[tight], uv[tight], T)
+            return T, reprojection_errors(K, P, uv, T) < tau
     return T, err < reproj_px
 
 

@@ -59,7 +59,7 @@ from perception.slam.objects import (
     scene_flow_points,
 )
 from perception.slam.shapes import DEFAULT_OFFSETS, corrected_centre, load_offsets
-from perception.stereo.refine import bbox, refine_mask_depth
+from perception.stereo.refine import bbox, refine_mask_depth, refine_point_depth
 from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
 from sim.geometry import inv_T, make_T
@@ -226,6 +226,21 @@ class SlamConfig:
     # -> 0.134 (0.175), urban 0.012 (0.029) -> 0.011 (0.014), default 0.011 (0.013) -> 0.011 (0.017),
     # convoy 0.010 (0.023) -> 0.011 (0.013)
     klt_refine: bool = True
+    # Three parts that take the frame-to-frame motion from biased to unbiased at the millimetre
+    # level (session 10). ATE (mm), GT priors, the evaluation set, median over its 4 seeds,
+    # before -> the inlier rule -> + the warped LK -> + the keypoints' own stereo: convoy 10.7 ->
+    # 6.5 -> 4.1 -> 3.7, default 10.9 -> 11.0 -> 6.0 -> 7.4, urban 10.9 -> (not run) -> 6.9 ->
+    # 6.9, air-threat 128 -> 123 -> 123 -> 70 (a throwaway runner over runs/evalset). With ground-truth
+    # depth and flow the steps had still come out 0.2-0.3 % short on convoy seed 12: 5 % of the
+    # points, on silhouettes, erred by 0.1-0.4 px and all were RANSAC inliers.
+    # the pose's inliers: within this many robust sigmas of the first fit (frontend.pnp); 0 = the
+    # RANSAC threshold reproj_px alone
+    inlier_sigmas: float = 3.0
+    # klt_refine compares each window through the local affine map of the flow (frontend.klt_refine)
+    klt_warp: bool = True
+    # each keypoint's depth from its own sub-pixel stereo match (perception/stereo/refine.py,
+    # refine_point_depth) instead of the depth map's pixel
+    point_stereo: bool = True
     map_every: int = 5
     map_voxel_m: float = 0.25  # one static map point per voxel of this size
     # GTSAM sliding window: measured it helps far-range views (air-threat ATE 0.69 -> 0.42 m, 0.18 m
@@ -249,6 +264,7 @@ class SlamConfig:
             "min_target_px",
             "imu_gate_px",
             "imu_max_jump_m",
+            "inlier_sigmas",
             "mask_margin_px",
         ):
             if getattr(self, name) < 0:
@@ -425,6 +441,10 @@ class DynamicSLAM:
         labels = pri.instance if (pri is not None and cfg.use_masks) else None
         t = self._tic()
         feats = fe.extract(left, depth, labels, self.orb, cfg.mask_margin_px)
+        if cfg.point_stereo and feats.gray is not None:
+            right_gray = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+            fb = self.K[0, 0] * self.meta.baseline_m
+            feats.depth = refine_point_depth(feats.gray, right_gray, feats.uv, feats.depth, depth, fb)
         feats.track = np.arange(self.next_landmark, self.next_landmark + len(feats.uv))  # new until matched
         self.next_landmark += len(feats.uv)
         self._toc("features", t)
@@ -501,7 +521,8 @@ class DynamicSLAM:
         if cfg.use_flow and prev["flow"] is not None:
             idx, uv, cur_idx = fe.flow_matches(sub, feats, prev["flow"])
             if cfg.klt_refine and p.gray is not None and feats.gray is not None:
-                uv = fe.klt_refine(p.gray, feats.gray, sub.uv[idx], uv)
+                warp = np.eye(2) + fe.flow_jacobian(prev["flow"], sub.uv[idx]) if cfg.klt_warp else None
+                uv = fe.klt_refine(p.gray, feats.gray, sub.uv[idx], uv, warp=warp)
         else:
             idx, uv, cur_idx = fe.descriptor_matches(sub, feats)
         P = fe.backproject(self.K, sub.uv[idx], sub.depth[idx]) if len(idx) else np.zeros((0, 3))
@@ -512,7 +533,7 @@ class DynamicSLAM:
             near = fe.reprojection_errors(self.K, P, uv, guess) < cfg.imu_gate_px
             if near.sum() >= max(cfg.min_inliers, 0.3 * len(P)):
                 idx, uv, cur_idx, P = idx[near], uv[near], cur_idx[near], P[near]
-        T, inl = fe.pnp(self.K, P, uv, guess, cfg.reproj_px, seed=cfg.seed + k)
+        T, inl = fe.pnp(self.K, P, uv, guess, cfg.reproj_px, seed=cfg.seed + k, inlier_sigmas=cfg.inlier_sigmas)
         if T is None or inl.sum() < cfg.min_inliers:
             self.lost.append(k)
             return X_prev @ inv_T(guess)

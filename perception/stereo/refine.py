@@ -232,6 +232,77 @@ def refine_mask_depth(
     return out, done
 
 
+def sample_at(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a float32 image at sub-pixel positions x, y (same shape, any rank)."""
+    shape, n = x.shape, x.size
+    cols = 1024  # remap's maps must stay below 32767 rows and columns
+    rows = -(-n // cols)
+    mx = np.zeros(rows * cols, np.float32)
+    my = np.zeros(rows * cols, np.float32)
+    mx[:n], my[:n] = x.ravel(), y.ravel()
+    mx, my = mx.reshape(rows, cols), my.reshape(rows, cols)
+    out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1)[:n].reshape(shape)
+
+
+def refine_point_depth(
+    left_gray: np.ndarray,
+    right_gray: np.ndarray,
+    uv: np.ndarray,
+    depth_px: np.ndarray,
+    depth: np.ndarray,
+    fx_baseline: float,
+    radius: int = 4,
+    iters: int = 10,
+    max_step_px: float = 0.5,
+) -> np.ndarray:
+    """The depth (N,) of keypoints uv (N, 2) from their own stereo match: Lucas-Kanade of the
+    (2 radius + 1)^2 patch round each sub-pixel position along the row of the right image,
+    started at the disparity of ``depth_px`` (the depth map at the keypoint's pixel, 0 = none).
+    The right patch is sheared by the vertical slope of the disparity map (smoothed), so a patch
+    of ground, whose disparity grows row by row, is matched as a whole. SGM's disparity comes
+    from the keypoint's pixel, not its sub-pixel position, and is biased at small disparities;
+    on convoy's and convoy seed 12's background keypoints the median error was 0.134 / 0.183 px
+    for SGM with the sub-pixel table and 0.072 / 0.109 px after this (a throwaway script
+    against the ground-truth depth). A keypoint whose match moves more than ``max_step_px``
+    from the start or fails keeps ``depth_px``."""
+    out = np.asarray(depth_px, np.float64).copy()
+    ok = out > 0
+    if not ok.any():
+        return out
+    H, W = left_gray.shape[:2]
+    L = left_gray.astype(np.float32)
+    R = right_gray.astype(np.float32)
+    Rx = cv2.Sobel(R, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    disp = np.where(depth > 0, fx_baseline / np.maximum(depth, 1e-3), 0).astype(np.float32)
+    slope_map = cv2.GaussianBlur(disp, (0, 0), 2.0)
+    q = uv[ok]
+    ij = np.clip(np.rint(q).astype(int), 0, [W - 1, H - 1])
+    up, down = np.clip(ij[:, 1] - 3, 0, H - 1), np.clip(ij[:, 1] + 3, 0, H - 1)
+    slope = (slope_map[down, ij[:, 0]] - slope_map[up, ij[:, 0]]) / np.maximum(down - up, 1)
+    a = np.arange(-radius, radius + 1, dtype=np.float64)
+    dx, dy = (g.ravel() for g in np.meshgrid(a, a))
+    xs = q[:, :1] + dx[None]
+    ys = q[:, 1:] + dy[None]
+    ref = sample_at(L, xs, ys)
+    d0 = fx_baseline / out[ok]
+    d = d0.copy()
+    for _ in range(iters):
+        xr = xs - d[:, None] - slope[:, None] * dy[None]
+        e = sample_at(R, xr, ys) - ref
+        g = sample_at(Rx, xr, ys)
+        h = (g * g).sum(1)
+        step = np.where(h > 1e-6, (g * e).sum(1) / np.maximum(h, 1e-6), 0.0)  # d e / d d = -g
+        d = d + step
+        if np.abs(step).max() < 1e-3:
+            break
+    good = np.isfinite(d) & (np.abs(d - d0) < max_step_px) & (d > 0.3)
+    z = out[ok]
+    z[good] = fx_baseline / d[good]
+    out[ok] = z
+    return out
+
+
 def measure(seq_dir: str, frame_step: int = 3, min_pixels: int = 50, params: RefineParams | None = None) -> dict:
     """Median-disparity error inside ground-truth masks, SGM alone and refined (px and m)."""
     from perception.stereo.sgm import SGMStereo

@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 
-from perception.stereo.refine import ObjectStereo, refine_mask_depth
+from perception.stereo.refine import ObjectStereo, refine_mask_depth, refine_point_depth
 from perception.stereo.sgm import SGMStereo
 
 
@@ -79,3 +79,32 @@ def test_textureless_or_tiny_masks_are_refused():
     tiny[10:12, 10:13] = True
     left, right, _, _ = _pair(3.0, size=(H, W), box=(20, 60, 30, 90))
     assert ObjectStereo(left, right).disparity(tiny, 3.0) is None
+
+
+def test_point_depth_follows_a_ground_like_disparity_slope():
+    """Keypoints on a surface whose disparity grows row by row (the ground ahead): started 0.3 px
+    off, each keypoint's own match finds its sub-pixel disparity; a textureless point keeps its
+    start, and a point with no depth stays without."""
+    H, W = 160, 240
+    tex = _texture(H, W + 60, 3, blur=1.2)
+    rows = np.arange(H, dtype=float)
+    field = 6.0 + 0.05 * rows  # disparity per row
+    cols = np.arange(W, dtype=float)
+    left = tex[:, :W].copy()
+    right = np.stack([np.interp(cols + field[y], np.arange(W + 60), tex[y]) for y in range(H)]).astype(np.float32)
+    left[:, 200:] = 90.0
+    right[:, 190:] = 90.0  # a flat patch on the right
+    fb = 100.0
+    depth = np.broadcast_to((fb / field)[:, None], (H, W)).astype(np.float32)
+    rng = np.random.default_rng(4)
+    uv = np.column_stack([rng.uniform(30, 170, 80), rng.uniform(20, 140, 80)])
+    d_true = 6.0 + 0.05 * uv[:, 1]
+    start = d_true + rng.choice([-0.3, 0.3], 80)
+    z0 = fb / start
+    z0[0] = 0.0
+    z = refine_point_depth(left, right, uv, z0, depth, fb)
+    d = np.where(z > 0, fb / np.maximum(z, 1e-9), 0)
+    assert z[0] == 0.0
+    assert np.median(np.abs(d[1:] - d_true[1:])) < 0.02
+    flat = np.array([[215.0, 80.0]])
+    np.testing.assert_allclose(refine_point_depth(left, right, flat, np.array([10.0]), depth, fb), [10.0])

@@ -293,6 +293,48 @@ def test_klt_refine_takes_a_shrunk_flow_to_the_true_motion():
     np.testing.assert_array_equal(fe.klt_refine(flat, flat, uv0, guess), guess)  # nothing to follow
 
 
+def test_warped_klt_follows_a_growing_patch_without_overshoot():
+    """The camera nears a textured wall: the image grows by 8 % about a point off the window.
+    Translation-only LK on keypoints (corners, texture on one side) follows the texture outwards;
+    compared through the flow's local affine map it finds the true motion."""
+    rng = np.random.default_rng(9)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 1.2)
+    c, s = np.array([160.0, 120.0]), 1.08
+    M = np.float32([[s, 0, (1 - s) * c[0]], [0, s, (1 - s) * c[1]]])
+    prev = tex.astype(np.uint8)
+    cur = cv2.warpAffine(tex, M, (320, 240), flags=cv2.INTER_CUBIC).astype(np.uint8)
+    orb = cv2.ORB_create(400)
+    uv0 = np.array([k.pt for k in orb.detect(prev, None)])
+    uv0 = uv0[np.all((uv0 > 40) & (uv0 < [280, 200]), 1)]
+    truth = c + s * (uv0 - c)
+    flow = np.zeros((240, 320, 2), np.float32)
+    yy, xx = np.mgrid[0:240, 0:320].astype(np.float32)
+    flow[..., 0], flow[..., 1] = (s - 1) * (xx - c[0]), (s - 1) * (yy - c[1])
+    guess = truth + rng.normal(0, 0.3, truth.shape)
+    J = fe.flow_jacobian(flow, uv0)
+    np.testing.assert_allclose(J, np.broadcast_to((s - 1) * np.eye(2), J.shape), atol=1e-5)
+    warped = fe.klt_refine(prev, cur, uv0, guess, warp=np.eye(2) + J)
+    plain = fe.klt_refine(prev, cur, uv0, guess)
+    e_w, e_p = (np.linalg.norm(x - truth, axis=1) for x in (warped, plain))
+    assert len(uv0) > 50
+    assert np.median(e_w) < 0.05 and np.median(e_w) < 0.5 * np.median(e_p)
+
+
+def test_pnp_inlier_sigmas_drop_the_small_biased_errors():
+    """5 % of the points err by 0.2-0.4 px all the same way (silhouette keypoints): inside the
+    RANSAC threshold they bias the pose; the robust-sigma inliers leave them out."""
+    rng = np.random.default_rng(10)
+    P, T, uv = _scene(rng, 400)
+    uv_n = uv + rng.normal(0, 0.03, uv.shape)
+    bad = rng.choice(len(uv), 20, replace=False)
+    uv_n[bad, 0] += rng.uniform(0.2, 0.4, 20)
+    T_plain, _ = fe.pnp(K, P, uv_n)
+    T_tight, inl = fe.pnp(K, P, uv_n, inlier_sigmas=3.0)
+    err = [np.linalg.norm(T_[:3, 3] - T[:3, 3]) for T_ in (T_plain, T_tight)]
+    assert not inl[bad].any() and inl.sum() > 0.95 * (len(P) - 20)
+    assert err[1] < 0.5 * err[0]
+
+
 def _majority_mover_frame(rng, T_true):
     """Frame k-1's keypoints (static ones, and more of an unmasked target moving 0.8 m sideways)
     and the dense flow that carries each to frame k."""
