@@ -39,6 +39,9 @@ VARIANTS = {
     "no masks": ("gt", {"use_masks": False}),
     "no mask margin": ("gt", {"mask_margin_px": 0}),
     "no sub-pixel table": ("gt", {"stereo_subpixel": False}),
+    "no robust inliers": ("gt", {"inlier_sigmas": 0.0}),
+    "no warped LK": ("gt", {"klt_warp": False}),
+    "no point stereo": ("gt", {"point_stereo": False}),
     "no LK refinement (learned priors)": ("learned", {"klt_refine": False}),
 }
 

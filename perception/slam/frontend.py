@@ -124,9 +124,9 @@ def klt_refine(
     image into the current one (I + the flow's Jacobian, ``flow_jacobian``); the window is
     compared through it. A patch grows as the camera nears it, and a translation-only match
     follows the texture outwards: on convoy, OpenCV's LK put background keypoints 0.019 px
-    (median) beyond their true motion of ~5.6 px, its trajectory 0.2-0.5 % long; through the warp
-    0.011 px, and the median error 0.156 -> 0.131 px (a throwaway script against the
-    ground-truth flow)."""
+    (median) beyond their true motion of ~5.6 px, and with ground-truth depth the trajectory came
+    out up to 0.5 % long; through the warp 0.011 px, and the median error 0.156 -> 0.131 px (a
+    throwaway script against the ground-truth flow)."""
     if len(uv0) == 0:
         return uv1
     if warp is not None:

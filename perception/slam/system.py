@@ -227,12 +227,13 @@ class SlamConfig:
     # convoy 0.010 (0.023) -> 0.011 (0.013)
     klt_refine: bool = True
     # Three parts that take the frame-to-frame motion from biased to unbiased at the millimetre
-    # level (session 10). ATE (mm), GT priors, the evaluation set, median over its 4 seeds,
-    # before -> the inlier rule -> + the warped LK -> + the keypoints' own stereo: convoy 10.7 ->
-    # 6.5 -> 4.1 -> 3.7, default 10.9 -> 11.0 -> 6.0 -> 7.4, urban 10.9 -> (not run) -> 6.9 ->
-    # 6.9, air-threat 128 -> 123 -> 123 -> 70 (a throwaway runner over runs/evalset). With ground-truth
-    # depth and flow the steps had still come out 0.2-0.3 % short on convoy seed 12: 5 % of the
-    # points, on silhouettes, erred by 0.1-0.4 px and all were RANSAC inliers.
+    # level (session 10): with ground-truth depth and flow the steps had still come out 0.2-0.3 %
+    # short on convoy seed 12, because 5 % of the points, on silhouettes, erred by 0.1-0.4 px and
+    # all were RANSAC inliers. ATE (m), GT priors, median over seeds 10-12 (`bfm bench --seeds 10
+    # 11 12 --frames 60`, runs/bench/s10-ablations), default / urban / convoy / air-threat: all
+    # three 0.007 / 0.008 / 0.004 / 0.061; without the inlier rule 0.011 / 0.012 / 0.009 / 0.068;
+    # without the warp 0.009 / 0.008 / 0.004 / 0.067; without the keypoint stereo 0.006 / 0.009 /
+    # 0.004 / 0.166; without any of them (session 9) 0.011 / 0.010 / 0.009 / 0.156.
     # the pose's inliers: within this many robust sigmas of the first fit (frontend.pnp); 0 = the
     # RANSAC threshold reproj_px alone
     inlier_sigmas: float = 3.0
