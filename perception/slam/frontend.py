@@ -163,29 +163,40 @@ def _warped_lk(
     iters: int = 10,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Newton on each point's translation, the (2 radius + 1)^2 window of the previous image
-    at uv0 against the current image at uv1 + warp (offsets). Returns (uv (N, 2), converged)."""
+    at uv0 against the current image at uv1 + warp (offsets). The Jacobian is the previous
+    window's gradient carried through the warp (inverse compositional), so each step samples
+    the current image once. Returns (uv (N, 2), converged)."""
     I0 = prev_gray.astype(np.float32)
     I1 = cur_gray.astype(np.float32)
-    gx = cv2.Sobel(I1, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-    gy = cv2.Sobel(I1, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    a = np.arange(-radius, radius + 1, dtype=np.float64)
-    off = np.stack([g.ravel() for g in np.meshgrid(a, a)], 1)  # (M, 2) window offsets (x, y)
-    ref = sample_at(I0, uv0[:, :1] + off[None, :, 0], uv0[:, 1:] + off[None, :, 1])
-    woff = np.einsum("nij,mj->nmi", warp, off)  # (N, M, 2)
+    a = np.arange(-radius - 1, radius + 2, dtype=np.float64)  # one pixel more for the gradient
+    ox, oy = (g.ravel() for g in np.meshgrid(a, a))
+    side = len(a)
+    big = sample_at(I0, uv0[:, :1] + ox[None], uv0[:, 1:] + oy[None]).reshape(-1, side, side)
+    ref = big[:, 1:-1, 1:-1].reshape(len(uv0), -1)
+    g0x = (0.5 * (big[:, 1:-1, 2:] - big[:, 1:-1, :-2])).reshape(len(uv0), -1)
+    g0y = (0.5 * (big[:, 2:, 1:-1] - big[:, :-2, 1:-1])).reshape(len(uv0), -1)
+    inner = np.abs(ox) <= radius
+    inner &= np.abs(oy) <= radius
+    ox, oy = ox[inner], oy[inner]
+    det_a = warp[:, 0, 0] * warp[:, 1, 1] - warp[:, 0, 1] * warp[:, 1, 0]
+    inv = np.stack([warp[:, 1, 1], -warp[:, 0, 1], -warp[:, 1, 0], warp[:, 0, 0]], 1) / det_a[:, None]
+    jx = inv[:, :1] * g0x + inv[:, 2:3] * g0y  # the current image's gradient = A^-T the previous one's
+    jy = inv[:, 1:2] * g0x + inv[:, 3:4] * g0y
+    hxx, hxy, hyy = (jx * jx).sum(1), (jx * jy).sum(1), (jy * jy).sum(1)
+    det = hxx * hyy - hxy**2
+    ok = det > 1e-6
+    safe = np.where(ok, det, 1.0)
+    wx = warp[:, 0, :1] * ox[None] + warp[:, 0, 1:] * oy[None]  # (N, M) warped offsets
+    wy = warp[:, 1, :1] * ox[None] + warp[:, 1, 1:] * oy[None]
     p = uv1.astype(np.float64).copy()
-    ok = np.ones(len(p), bool)
+    act = np.flatnonzero(ok)  # the points still moving
     for _ in range(iters):
-        x, y = p[:, :1] + woff[..., 0], p[:, 1:] + woff[..., 1]
-        e = sample_at(I1, x, y) - ref
-        jx, jy = sample_at(gx, x, y), sample_at(gy, x, y)
-        hxx, hxy, hyy = (jx * jx).sum(1), (jx * jy).sum(1), (jy * jy).sum(1)
-        bx, by = -(jx * e).sum(1), -(jy * e).sum(1)
-        det = hxx * hyy - hxy**2
-        ok = det > 1e-6
-        safe = np.where(ok, det, 1.0)
-        step = np.where(ok[:, None], np.column_stack([hyy * bx - hxy * by, hxx * by - hxy * bx]) / safe[:, None], 0.0)
-        p += step
-        if np.abs(step).max() < 1e-3:
+        e = sample_at(I1, p[act, :1] + wx[act], p[act, 1:] + wy[act]) - ref[act]
+        bx, by = -(jx[act] * e).sum(1), -(jy[act] * e).sum(1)
+        step = np.column_stack([hyy[act] * bx - hxy[act] * by, hxx[act] * by - hxy[act] * bx]) / safe[act, None]
+        p[act] += step
+        act = act[np.abs(step).max(1) >= 0.01]  # OpenCV's LK stops at the same step
+        if not len(act):
             break
     return p, ok
 

@@ -235,6 +235,8 @@ def refine_mask_depth(
 def sample_at(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Bilinear samples of a float32 image at sub-pixel positions x, y (same shape, any rank)."""
     shape, n = x.shape, x.size
+    if n == 0:
+        return np.zeros(shape, np.float32)
     cols = 1024  # remap's maps must stay below 32767 rows and columns
     rows = -(-n // cols)
     mx = np.zeros(rows * cols, np.float32)
@@ -243,6 +245,21 @@ def sample_at(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     mx, my = mx.reshape(rows, cols), my.reshape(rows, cols)
     out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(-1)[:n].reshape(shape)
+
+
+def _disparity_slope(depth: np.ndarray, ij: np.ndarray, fx_baseline: float, rows: int = 3, half: int = 2) -> np.ndarray:
+    """d disparity / d row at pixels ij (N, 2): the mean disparity of the depth map over 2 half + 1
+    columns ``rows`` below against ``rows`` above (0 where either has no depth)."""
+    H, W = depth.shape[:2]
+    cols = np.clip(ij[:, :1] + np.arange(-half, half + 1)[None], 0, W - 1)
+    means = []
+    for dr in (-rows, rows):
+        r = np.clip(ij[:, 1] + dr, 0, H - 1)
+        z = depth[r[:, None], cols].astype(np.float64)
+        n = (z > 0).sum(1)
+        means.append(np.where(n > 0, (fx_baseline / np.maximum(z, 1e-6) * (z > 0)).sum(1) / np.maximum(n, 1), np.nan))
+    slope = (means[1] - means[0]) / (2 * rows)
+    return np.where(np.isfinite(slope), slope, 0.0)
 
 
 def refine_point_depth(
@@ -259,13 +276,14 @@ def refine_point_depth(
     """The depth (N,) of keypoints uv (N, 2) from their own stereo match: Lucas-Kanade of the
     (2 radius + 1)^2 patch round each sub-pixel position along the row of the right image,
     started at the disparity of ``depth_px`` (the depth map at the keypoint's pixel, 0 = none).
-    The right patch is sheared by the vertical slope of the disparity map (smoothed), so a patch
-    of ground, whose disparity grows row by row, is matched as a whole. SGM's disparity comes
-    from the keypoint's pixel, not its sub-pixel position, and is biased at small disparities;
-    on convoy's and convoy seed 12's background keypoints the median error was 0.134 / 0.183 px
-    for SGM with the sub-pixel table and 0.072 / 0.109 px after this (a throwaway script
-    against the ground-truth depth). A keypoint whose match moves more than ``max_step_px``
-    from the start or fails keeps ``depth_px``."""
+    The right window is sheared by the vertical slope of the disparity map, so a window of
+    ground, whose disparity grows row by row, is matched as a whole. SGM's disparity comes from
+    the keypoint's pixel, not its sub-pixel position, and is biased at small disparities; on the
+    background keypoints of convoy and its seed 12 (every 5th frame) the median error was 0.101 /
+    0.135 px for SGM with the sub-pixel table and 0.052 / 0.068 px after this (a throwaway script
+    against the ground-truth depth). The Jacobian is the left window's gradient (inverse
+    compositional). A keypoint whose match moves more than ``max_step_px`` from the start, or
+    whose window is flat, keeps ``depth_px``."""
     out = np.asarray(depth_px, np.float64).copy()
     ok = out > 0
     if not ok.any():
@@ -273,28 +291,28 @@ def refine_point_depth(
     H, W = left_gray.shape[:2]
     L = left_gray.astype(np.float32)
     R = right_gray.astype(np.float32)
-    Rx = cv2.Sobel(R, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-    disp = np.where(depth > 0, fx_baseline / np.maximum(depth, 1e-3), 0).astype(np.float32)
-    slope_map = cv2.GaussianBlur(disp, (0, 0), 2.0)
     q = uv[ok]
     ij = np.clip(np.rint(q).astype(int), 0, [W - 1, H - 1])
-    up, down = np.clip(ij[:, 1] - 3, 0, H - 1), np.clip(ij[:, 1] + 3, 0, H - 1)
-    slope = (slope_map[down, ij[:, 0]] - slope_map[up, ij[:, 0]]) / np.maximum(down - up, 1)
-    a = np.arange(-radius, radius + 1, dtype=np.float64)
-    dx, dy = (g.ravel() for g in np.meshgrid(a, a))
-    xs = q[:, :1] + dx[None]
-    ys = q[:, 1:] + dy[None]
-    ref = sample_at(L, xs, ys)
+    slope = _disparity_slope(depth, ij, fx_baseline)
+    a = np.arange(-radius - 1, radius + 2, dtype=np.float64)  # one pixel more for the gradient
+    side = len(a)
+    big = sample_at(L, q[:, :1] + np.tile(a, side)[None], q[:, 1:] + np.repeat(a, side)[None]).reshape(-1, side, side)
+    ref = big[:, 1:-1, 1:-1].reshape(len(q), -1)
+    g = (0.5 * (big[:, 1:-1, 2:] - big[:, 1:-1, :-2])).reshape(len(q), -1)  # the left window's d/du
+    h = (g * g).sum(1)
+    b = np.arange(-radius, radius + 1, dtype=np.float64)
+    dx, dy = np.tile(b, len(b)), np.repeat(b, len(b))
     d0 = fx_baseline / out[ok]
     d = d0.copy()
+    act = np.flatnonzero(h > 1e-6)  # the points still moving; a flat window keeps its start
     for _ in range(iters):
-        xr = xs - d[:, None] - slope[:, None] * dy[None]
-        e = sample_at(R, xr, ys) - ref
-        g = sample_at(Rx, xr, ys)
-        h = (g * g).sum(1)
-        step = np.where(h > 1e-6, (g * e).sum(1) / np.maximum(h, 1e-6), 0.0)  # d e / d d = -g
-        d = d + step
-        if np.abs(step).max() < 1e-3:
+        xr = q[act, :1] + dx[None] - d[act, None] - slope[act, None] * dy[None]
+        e = sample_at(R, xr, q[act, 1:] + dy[None]) - ref[act]
+        # at the match the right window is the left one: d e / d d = -(the left window's d/du)
+        step = (g[act] * e).sum(1) / h[act]
+        d[act] += step
+        act = act[np.abs(step) >= 0.01]
+        if not len(act):
             break
     good = np.isfinite(d) & (np.abs(d - d0) < max_step_px) & (d > 0.3)
     z = out[ok]
