@@ -230,10 +230,12 @@ class SlamConfig:
     # level (session 10): with ground-truth depth and flow the steps had still come out 0.2-0.3 %
     # short on convoy seed 12, because 5 % of the points, on silhouettes, erred by 0.1-0.4 px and
     # all were RANSAC inliers. ATE (m), GT priors, median over seeds 10-12 (`bfm bench --seeds 10
-    # 11 12 --frames 60`, runs/bench/s10-ablations), default / urban / convoy / air-threat: all
-    # three 0.007 / 0.008 / 0.004 / 0.061; without the inlier rule 0.011 / 0.012 / 0.009 / 0.068;
-    # without the warp 0.009 / 0.008 / 0.004 / 0.067; without the keypoint stereo 0.006 / 0.009 /
-    # 0.004 / 0.166; without any of them (session 9) 0.011 / 0.010 / 0.009 / 0.156.
+    # 11 12 --frames 60`, runs/bench/s10-ablations, before the Gauss-Newton loops were sped up;
+    # with them, runs/bench/s10-seeds-final, 0.007 / 0.010 / 0.005 / 0.062), default / urban /
+    # convoy / air-threat: all three 0.007 / 0.008 / 0.004 / 0.061; without the inlier rule 0.011 /
+    # 0.012 / 0.009 / 0.068; without the warp 0.009 / 0.008 / 0.004 / 0.067; without the keypoint
+    # stereo 0.006 / 0.009 / 0.004 / 0.166; without any of them (session 9) 0.011 / 0.010 / 0.009 /
+    # 0.156.
     # the pose's inliers: within this many robust sigmas of the first fit (frontend.pnp); 0 = the
     # RANSAC threshold reproj_px alone
     inlier_sigmas: float = 3.0
