@@ -203,6 +203,9 @@ def cmd_slam(a: argparse.Namespace) -> int:
         mask_margin_px=a.mask_margin,
         stereo_subpixel=not a.no_subpixel,
         klt_refine=not a.no_klt,
+        klt_warp=not a.no_klt_warp,
+        point_stereo=not a.no_point_stereo,
+        inlier_sigmas=0.0 if a.no_robust_inliers else SlamConfig.inlier_sigmas,
         **({"body_templates": ""} if a.no_body_fit else {}),
         **({"far_depth_m": a.far_depth} if a.far_depth is not None else {}),
         **({"max_target_range_m": a.max_target_range} if a.max_target_range is not None else {}),
@@ -416,6 +419,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sl.add_argument(
         "--no-klt", action="store_true", help="ablation: flow-guided matches where the flow puts them, no LK refinement"
+    )
+    sl.add_argument(
+        "--no-klt-warp", action="store_true", help="ablation: LK on square windows, not through the flow's warp"
+    )
+    sl.add_argument(
+        "--no-point-stereo", action="store_true", help="ablation: keypoint depth from the depth map's pixel alone"
+    )
+    sl.add_argument(
+        "--no-robust-inliers", action="store_true", help="ablation: the pose's inliers by the RANSAC threshold alone"
     )
     sl.add_argument("--feed", metavar="HOST:PORT", help="publish a JSON line per frame to local subscribers")
     sl.add_argument("--overwrite", action="store_true")
