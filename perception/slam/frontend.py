@@ -56,16 +56,7 @@ def backproject(K: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
 
 def sample_flow(flow: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear sample of a flow field at sub-pixel positions uv (N, 2)."""
-    if len(uv) == 0:
-        return np.zeros((0, 2))
-    m = cv2.remap(
-        flow,
-        uv[:, 0].astype(np.float32).reshape(-1, 1),
-        uv[:, 1].astype(np.float32).reshape(-1, 1),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    return m.reshape(-1, 2).astype(np.float64)
+    return sample_at(flow, uv[:, 0], uv[:, 1]).reshape(-1, 2).astype(np.float64)
 
 
 def flow_matches(prev: Features, cur: Features, flow: np.ndarray, radius: float = 2.5, max_hamming: int = 64):

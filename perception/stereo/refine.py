@@ -233,10 +233,12 @@ def refine_mask_depth(
 
 
 def sample_at(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of a float32 image at sub-pixel positions x, y (same shape, any rank)."""
+    """Bilinear samples of an image at sub-pixel positions x, y (same shape, any rank); an image
+    of C channels gives shape + (C,)."""
     shape, n = x.shape, x.size
+    extra = img.shape[2:]
     if n == 0:
-        return np.zeros(shape, np.float32)
+        return np.zeros(shape + extra, img.dtype)
     cols = 1024  # remap's maps must stay below 32767 rows and columns
     rows = -(-n // cols)
     mx = np.zeros(rows * cols, np.float32)
@@ -244,7 +246,7 @@ def sample_at(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     mx[:n], my[:n] = x.ravel(), y.ravel()
     mx, my = mx.reshape(rows, cols), my.reshape(rows, cols)
     out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(-1)[:n].reshape(shape)
+    return out.reshape(rows * cols, *extra)[:n].reshape(shape + extra)
 
 
 def _disparity_slope(depth: np.ndarray, ij: np.ndarray, fx_baseline: float, rows: int = 3, half: int = 2) -> np.ndarray:
