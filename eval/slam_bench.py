@@ -39,6 +39,7 @@ def slam_bench(
     imu: str = "loose",
     progress: bool = True,
     limit: int | None = None,
+    read_ahead: bool = True,
 ) -> dict:
     from eval.bench import sequence_for
     from perception.slam.system import DynamicSLAM, SlamConfig, open_priors
@@ -56,18 +57,22 @@ def slam_bench(
         from tqdm import tqdm
 
         bar = tqdm(total=n, unit="frame", desc="slam bench", file=sys.stderr)
-    t0 = time.perf_counter()
-    for k in range(n):
-        slam.step(seq.rgb(k), seq.rgb(k, 1), int(seq.t_ns[k]), src.get(k) if src else None)
+
+    def on_frame(k):
         if k % every == 0 or k == n - 1:
             samples.append((k + 1, rss_mb()))
         if bar is not None:
             bar.update(1)
+
+    t0 = time.perf_counter()
+    try:
+        slam.run(seq, src, progress=False, on_frame=on_frame, read_ahead=read_ahead, limit=n)
+    finally:
+        if src is not None:
+            src.close()
     wall = time.perf_counter() - t0
     if bar is not None:
         bar.close()
-    if src is not None:
-        src.close()
     r = slam.result()
     out = Path(out)
     slam.write(out, r, {"sequence": str(seq_dir), "priors": priors})
@@ -83,6 +88,7 @@ def slam_bench(
         "image_size": [seq.meta.width, seq.meta.height],
         "priors": priors,
         "imu": imu,
+        "read_ahead": read_ahead,
         "slam_fps": r["fps"],
         "loop_fps_with_reading": n / wall,
         "median_ms_per_stage": timing,
@@ -106,8 +112,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--every", type=int, default=50, help="sample memory every N frames")
     p.add_argument("--limit", type=int, help="only the first N frames of the sequence")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument(
+        "--no-read-ahead",
+        action="store_true",
+        help="read each frame and compute its stereo in the SLAM thread (the frames/s then excludes the reading)",
+    )
     a = p.parse_args(argv)
-    r = slam_bench(a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet, a.limit)
+    r = slam_bench(
+        a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet, a.limit, not a.no_read_ahead
+    )
     pts = r["rss_mb"]
     marks = [pts[0], pts[len(pts) // 4], pts[len(pts) // 2], pts[-1]]
     print(

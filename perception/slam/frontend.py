@@ -59,6 +59,9 @@ def sample_flow(flow: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return sample_at(flow, uv[:, 0], uv[:, 1]).reshape(-1, 2).astype(np.float64)
 
 
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(1).astype(np.int32)
+
+
 def flow_matches(prev: Features, cur: Features, flow: np.ndarray, radius: float = 2.5, max_hamming: int = 64):
     """Associate keypoints of k-1 with frame k by the dense flow (eq. 4): each predicted position
     C_{k-1} + Phi snaps to the best-matching ORB keypoint of frame k within ``radius`` px if its
@@ -69,23 +72,22 @@ def flow_matches(prev: Features, cur: Features, flow: np.ndarray, radius: float 
     inside = (pred[:, 0] >= 0) & (pred[:, 0] <= W - 1) & (pred[:, 1] >= 0) & (pred[:, 1] <= H - 1)
     idx = np.flatnonzero(inside)
     uv = pred[idx].copy()
-    snapped = np.zeros(len(idx), bool)
     cur_idx = np.full(len(idx), -1)
     if len(cur.uv) and len(idx):
         from scipy.spatial import cKDTree
 
-        tree = cKDTree(cur.uv)
-        cand = tree.query_ball_point(uv, radius)
-        for n, (i, c) in enumerate(zip(idx, cand, strict=True)):
-            if not c:
-                continue
-            c = np.asarray(c)
-            ham = np.unpackbits(np.bitwise_xor(cur.desc[c], prev.desc[i]), axis=1).sum(1)
-            b = int(np.argmin(ham))
-            if ham[b] <= max_hamming:
-                uv[n] = cur.uv[c[b]]
-                snapped[n] = True
-                cur_idx[n] = c[b]
+        cand = cKDTree(cur.uv).query_ball_point(uv, radius)
+        counts = np.fromiter((len(c) for c in cand), np.int64, len(cand))
+        if counts.sum():
+            n = np.repeat(np.arange(len(idx)), counts)  # one row per (prediction, candidate) pair
+            c = np.concatenate([np.asarray(x, np.int64) for x in cand if x])
+            ham = _POPCOUNT[np.bitwise_xor(cur.desc[c], prev.desc[idx[n]])].sum(1)
+            # per prediction the candidate of least Hamming distance, the lowest index on a tie
+            o = np.lexsort((c, ham, n))
+            first = o[np.r_[True, n[o][1:] != n[o][:-1]]]
+            best = first[ham[first] <= max_hamming]
+            uv[n[best]] = cur.uv[c[best]]
+            cur_idx[n[best]] = c[best]
     return idx, uv, cur_idx
 
 
@@ -279,17 +281,7 @@ def refine_lm(K, P, uv, T, iters: int = 10, huber_px: float = 1.5, prior: tuple 
         ok = z > 1e-3
         Xo, zo = X[ok], z[ok]
         r = np.column_stack([fx * Xo[:, 0] / zo + K[0, 2], fy * Xo[:, 1] / zo + K[1, 2]]) - uv[ok]
-        # d pixel / d point (camera frame), d point / d xi = [I, -[X]x]
-        J = np.zeros((len(Xo), 2, 6))
-        J[:, 0, 0] = fx / zo
-        J[:, 0, 2] = -fx * Xo[:, 0] / zo**2
-        J[:, 1, 1] = fy / zo
-        J[:, 1, 2] = -fy * Xo[:, 1] / zo**2
-        dpx = J[:, :, :3].copy()
-        for a in range(3):  # rotation columns: dpx @ (-[X]x e_a) = dpx @ (e_a x X)
-            e = np.zeros(3)
-            e[a] = 1
-            J[:, :, 3 + a] = np.einsum("nij,nj->ni", dpx, np.cross(e, Xo))
+        J = pixel_jacobian(K, Xo)
         n = np.linalg.norm(r, axis=1)
         w = np.where(n <= huber_px, 1.0, huber_px / np.maximum(n, 1e-12))
         Jf = J.reshape(-1, 6)
@@ -307,11 +299,25 @@ def refine_lm(K, P, uv, T, iters: int = 10, huber_px: float = 1.5, prior: tuple 
         T_new = se3_exp(xi) @ T
         if _cost(K, P, uv, T_new, huber_px, prior) < cost:
             T, lam = T_new, lam * 0.3
-            if np.linalg.norm(xi) < 1e-10:
+            if np.linalg.norm(xi) < 1e-9:  # nanometres, nanoradians: converged
                 break
         else:
             lam *= 10
     return T
+
+
+def pixel_jacobian(K: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """(N, 2, 6) d pixel / d xi of camera-frame points X (N, 3) under the left perturbation
+    X <- X + rho + phi x X, xi = (rho, phi) (d X / d phi = -[X]x)."""
+    fx, fy = K[0, 0], K[1, 1]
+    iz = 1.0 / X[:, 2]
+    xz, yz = X[:, 0] * iz, X[:, 1] * iz
+    J = np.empty((len(X), 2, 6))
+    J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = fx * iz, 0.0, -fx * xz * iz
+    J[:, 0, 3], J[:, 0, 4], J[:, 0, 5] = -fx * xz * yz, fx * (1 + xz * xz), -fx * yz
+    J[:, 1, 0], J[:, 1, 1], J[:, 1, 2] = 0.0, fy * iz, -fy * yz * iz
+    J[:, 1, 3], J[:, 1, 4], J[:, 1, 5] = -fy * (1 + yz * yz), fy * xz * yz, fy * xz
+    return J
 
 
 def _cost(K, P, uv, T, huber_px, prior) -> float:

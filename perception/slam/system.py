@@ -28,8 +28,9 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -303,6 +304,19 @@ class FrameEstimate:
     targets: list[dict]
 
 
+@dataclass
+class Prepared:
+    """DynamicSLAM.prepare's result: one frame's work that needs no earlier frame."""
+
+    depth: np.ndarray  # stereo depth (m, 0 = none)
+    labels: np.ndarray | None  # the priors' instance image, None without masks
+    feats: fe.Features  # ORB keypoints with their keypoint-stereo depth (track ids not yet given)
+    masks: dict[int, np.ndarray]  # instance masks by tag
+    object_depth: np.ndarray | None  # depth with the targets' refined disparity planes (None: not yet)
+    refined: set[int]  # tags whose depth is the refined plane
+    timing: dict[str, float]  # ms per stage
+
+
 class DynamicSLAM:
     """The SLAM state. Offline: ``DynamicSLAM(seq.meta, cfg, imu=seq.imu()).run(seq, priors)``.
     Online (frame by frame, e.g. in the closed loop): ``add_imu`` the samples as they arrive,
@@ -312,7 +326,7 @@ class DynamicSLAM:
         self.meta, self.cfg = meta, cfg.resolved()
         self.feed = feed  # perception.feed.FeedServer: one JSON line per frame to subscribers
         self.K = meta.K
-        self.stereo = SGMStereo(self.K[0, 0], meta.baseline_m, subpixel="default" if self.cfg.stereo_subpixel else None)
+        self.stereo = self._new_stereo()
         self.orb = cv2.ORB_create(nfeatures=self.cfg.orb_features)
         self.T_cam_body = inv_T(meta.T_body_cam0)
         self.X: list[np.ndarray] = []  # T_world_cam0 per frame
@@ -366,6 +380,9 @@ class DynamicSLAM:
         self._seconds = 0.0
 
     # ------------------------------------------------------------------ helpers
+    def _new_stereo(self) -> SGMStereo:
+        return SGMStereo(self.K[0, 0], self.meta.baseline_m, subpixel="default" if self.cfg.stereo_subpixel else None)
+
     def _tic(self):
         return time.perf_counter()
 
@@ -390,21 +407,84 @@ class DynamicSLAM:
         self.map_pts = [P @ A[:3, :3].T for P in self.map_pts]
 
     # ------------------------------------------------------------------ the loop
-    def run(self, seq: fmt.Sequence, priors: PriorsSource | None, progress: bool = True) -> dict:
-        """Every frame of a sequence in order; returns {"frames", "lost", "seconds", "fps"}."""
+    def run(
+        self,
+        seq: fmt.Sequence,
+        priors: PriorsSource | None,
+        progress: bool = True,
+        on_frame=None,
+        read_ahead: bool = True,
+        limit: int | None = None,
+    ) -> dict:
+        """Every frame of a sequence in order; returns {"frames", "lost", "seconds", "fps"}.
+
+        read_ahead: a reader thread reads the frames in order (images, priors) and a worker thread
+        does the next frame's ``prepare`` work (stereo depth, features and their keypoint stereo,
+        with its own SGM and ORB) while frame k is tracked, so SGM, ORB and the PNG decoding, which
+        release the GIL, use the second core. (With the targets' stereo on that thread too it was
+        the slower one, by ~35 ms a frame; with two such threads the GIL slowed the tracking more
+        than they gained: slam_bench on 300 frames.) The results are the same
+        bytes as without; the frames/s then counts the time spent waiting for the workers too.
+        on_frame(k): called after each frame (slam_bench samples memory); limit: only the first
+        frames."""
+        n = min(seq.n, limit) if limit else seq.n
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=seq.n, unit="frame", desc=f"slam {self.cfg.mode}", file=sys.stderr)
-        for k in range(seq.n):
-            t0 = self._tic()
+            bar = tqdm(total=n, unit="frame", desc=f"slam {self.cfg.mode}", file=sys.stderr)
+
+        def read(k):
+            t = self._tic()
             left, right = seq.rgb(k), seq.rgb(k, 1)
             pri = priors.get(k) if priors is not None else None
-            self._toc("read", t0)
-            self.step(left, right, int(seq.t_ns[k]), pri)
-            if bar is not None:
-                bar.update(1)
+            self._toc("read", t)
+            return left, right, pri
+
+        ahead = 1 if read_ahead and n > 1 else 0
+        local = threading.local()
+
+        def work(read_future):
+            left, right, pri = read_future.result()
+            if not hasattr(local, "stereo"):  # OpenCV's matchers keep buffers: one per thread
+                local.stereo, local.orb = self._new_stereo(), cv2.ORB_create(nfeatures=self.cfg.orb_features)
+            return left, right, pri, self.prepare(left, right, pri, stereo=local.stereo, orb=local.orb, targets=False)
+
+        reader = workers = None
+        queue: deque = deque()
+        if ahead:
+            from concurrent.futures import ThreadPoolExecutor
+
+            reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="slam-read")
+            workers = ThreadPoolExecutor(max_workers=ahead, thread_name_prefix="slam-prepare")
+
+        def submit(k):
+            queue.append(workers.submit(work, reader.submit(read, k)))
+
+        try:
+            for k in range(ahead):
+                submit(k)
+            for k in range(n):
+                if not ahead:
+                    left, right, pri = read(k)
+                    prepared = None
+                else:
+                    t = self._tic()
+                    left, right, pri, prepared = queue.popleft().result()
+                    wait = time.perf_counter() - t
+                    self.timing["wait"].append(1000 * wait)
+                    self._seconds += wait  # the workers' stereo, where it is the bottleneck, counts
+                    if k + ahead < n:
+                        submit(k + ahead)
+                self.step(left, right, int(seq.t_ns[k]), pri, prepared=prepared)
+                if on_frame is not None:
+                    on_frame(k)
+                if bar is not None:
+                    bar.update(1)
+        finally:
+            for pool in (workers, reader):
+                if pool is not None:
+                    pool.shutdown(wait=True, cancel_futures=True)
         if bar is not None:
             bar.close()
         return self.result()
@@ -418,6 +498,56 @@ class DynamicSLAM:
         if self.imu_on:
             self.imu.extend(np.asarray(t_ns, np.int64), np.asarray(gyro, float), np.asarray(accel, float))
 
+    def prepare(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        pri: FramePriors | None,
+        depth: np.ndarray | None = None,
+        stereo: SGMStereo | None = None,
+        orb=None,
+        targets: bool = True,
+    ) -> Prepared:
+        """The work on one frame that needs nothing of the frames before: stereo depth (unless the
+        priors or the caller give it), ORB features with their keypoint stereo, the instance masks
+        and the targets' disparity planes. ``run`` does it for frame k+1 on its read-ahead thread
+        while frame k is tracked; stereo, orb: that thread's own (default: this object's);
+        targets=False leaves the targets' stereo to ``step``."""
+        cfg = self.cfg
+        stereo, orb = stereo or self.stereo, orb or self.orb
+        timing = defaultdict(float)
+        if pri is not None and pri.depth_m is not None:
+            depth = pri.depth_m
+        elif depth is None:
+            t = self._tic()
+            depth = stereo(left, right)
+            timing["stereo"] = 1000 * (time.perf_counter() - t)
+        labels = pri.instance if (pri is not None and cfg.use_masks) else None
+        t = self._tic()
+        feats = fe.extract(left, depth, labels, orb, cfg.mask_margin_px)
+        if cfg.point_stereo and feats.gray is not None:
+            right_gray = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+            fb = self.K[0, 0] * self.meta.baseline_m
+            feats.depth = refine_point_depth(feats.gray, right_gray, feats.uv, feats.depth, depth, fb)
+        timing["features"] = 1000 * (time.perf_counter() - t)
+        f = Prepared(depth, labels, feats, {}, None, set(), dict(timing))
+        if targets:
+            self._target_stereo(f, left, right, pri)
+        return f
+
+    def _target_stereo(self, f: Prepared, left: np.ndarray, right: np.ndarray, pri: FramePriors | None) -> None:
+        """f's instance masks and the depth with the targets' disparity planes."""
+        f.object_depth = f.depth
+        if f.labels is None or pri is None:
+            return
+        t = self._tic()
+        every = {int(d["id"]): f.labels == int(d["id"]) for d in pri.detections}
+        f.masks = {i: m for i, m in every.items() if m.any()}
+        if self.cfg.object_stereo:
+            fb = self.K[0, 0] * self.meta.baseline_m
+            f.object_depth, f.refined = refine_mask_depth(f.depth, left, right, f.masks, fb)
+        f.timing["object stereo"] = 1000 * (time.perf_counter() - t)
+
     def step(
         self,
         left: np.ndarray,
@@ -425,10 +555,15 @@ class DynamicSLAM:
         t_ns: int,
         pri: FramePriors | None,
         flow_prev: np.ndarray | None = None,
+        depth: np.ndarray | None = None,
+        prepared: Prepared | None = None,
     ) -> FrameEstimate:
         """Process the next frame. pri: its priors (instance masks, detections, optionally depth);
         flow_prev: the flow from the previous frame to this one where the caller only learns it
-        now (online); offline it is the previous frame's ``pri.flow``."""
+        now (online); offline it is the previous frame's ``pri.flow``. depth: this frame's stereo
+        depth (m) where the caller has computed it already; else the priors' depth or, without
+        one, SGM here. prepared: ``prepare``'s result for this frame (``run``'s read-ahead thread
+        computes it), which supersedes depth."""
         cfg = self.cfg
         k = len(self.X)
         if self.t_ns and t_ns <= self.t_ns[-1]:
@@ -438,19 +573,14 @@ class DynamicSLAM:
         if prev is not None and flow_prev is not None:
             prev["flow"] = flow_prev
         t0 = self._tic()
-        t = self._tic()
-        depth = pri.depth_m if pri is not None and pri.depth_m is not None else self.stereo(left, right)
-        self._toc("stereo", t)
-        labels = pri.instance if (pri is not None and cfg.use_masks) else None
-        t = self._tic()
-        feats = fe.extract(left, depth, labels, self.orb, cfg.mask_margin_px)
-        if cfg.point_stereo and feats.gray is not None:
-            right_gray = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
-            fb = self.K[0, 0] * self.meta.baseline_m
-            feats.depth = refine_point_depth(feats.gray, right_gray, feats.uv, feats.depth, depth, fb)
+        f = prepared if prepared is not None else self.prepare(left, right, pri, depth)
+        if f.object_depth is None:
+            self._target_stereo(f, left, right, pri)
+        depth, labels, feats = f.depth, f.labels, f.feats
+        for name, ms in f.timing.items():
+            self.timing[name].append(ms)
         feats.track = np.arange(self.next_landmark, self.next_landmark + len(feats.uv))  # new until matched
         self.next_landmark += len(feats.uv)
-        self._toc("features", t)
         t = self._tic()
         X = self._first_pose(t_ns) if k == 0 else self._track(k, prev, feats)
         self.X.append(X)
@@ -463,13 +593,7 @@ class DynamicSLAM:
             self._imu_update(k)
         t = self._tic()
         if labels is not None and pri is not None:
-            odepth, self._refined = depth, set()
-            masks = {int(d["id"]): labels == int(d["id"]) for d in pri.detections}
-            self._masks = {i: m for i, m in masks.items() if m.any()}
-            if cfg.object_stereo:
-                odepth, self._refined = refine_mask_depth(
-                    depth, left, right, self._masks, self.K[0, 0] * self.meta.baseline_m
-                )
+            odepth, self._refined, self._masks = f.object_depth, f.refined, f.masks
             self._objects(k, pri, labels, odepth, prev)
             depth = odepth  # the next frame's scene flow starts from the targets' refined depth
             if self.window is not None and cfg.object_motion:

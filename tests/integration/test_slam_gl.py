@@ -167,3 +167,22 @@ def test_body_templates_learn_and_fit_on_a_generated_sequence(seq_dir, tmp_path)
     r = evaluate_fits([seq_dir], load_templates(tmp_path / "t.json"), load_offsets(), depth="gt", frame_step=2)
     assert r["views"] > 0
     assert r["body_rmse_m"] < 0.6 * r["centroid_rmse_m"]  # measured 0.37 vs 1.33 m (33 views)
+
+
+def test_read_ahead_thread_gives_the_same_run(seq_dir):
+    """run()'s reader and prepare threads change when the work is done, not what it gives: the
+    poses and the target rows are the same bytes with and without them."""
+    from perception.slam.system import DynamicSLAM, open_priors
+
+    seq = fmt.Sequence(seq_dir)
+    runs = []
+    for read_ahead in (True, False):
+        src = open_priors(seq, "gt")
+        slam = DynamicSLAM(seq.meta, SlamConfig(), imu=seq.imu())
+        r = slam.run(seq, src, progress=False, read_ahead=read_ahead)
+        src.close()
+        assert r["frames"] == seq.n
+        runs.append((np.array(slam.X), [list(row) for row in slam.rows.all()]))
+        assert ("wait" in slam.timing) == read_ahead
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    assert runs[0][1] == runs[1][1] and len(runs[0][1]) > 0

@@ -68,6 +68,38 @@ def test_flow_matches_follow_the_flow_and_snap_to_keypoints():
     np.testing.assert_allclose(uv, uv0 + [3.3, -1.8])
 
 
+def test_flow_matches_pick_the_least_hamming_candidate_and_respect_the_limit():
+    """Three keypoints within the radius of one prediction: the one of least Hamming distance wins,
+    the lower index on a tie; a prediction whose only candidate is too far in Hamming keeps the
+    flow position."""
+    flow = np.zeros((100, 100, 2), np.float32)
+    d0 = np.zeros((2, 32), np.uint8)
+    prev = fe.Features(np.array([[50.0, 50.0], [20.0, 20.0]]), d0, np.full(2, 5.0), np.zeros(2, int))
+    cur_desc = np.zeros((5, 32), np.uint8)
+    cur_desc[0, :2] = 0xFF  # 16 bits off
+    cur_desc[1, :1] = 0x0F  # 4 bits off
+    cur_desc[2, :1] = 0xF0  # 4 bits off too: a tie, the lower index (1) wins
+    cur_desc[3] = 0xFF  # 256 bits off: beyond max_hamming, prediction 1 keeps the flow position
+    cur_desc[4, :1] = 0x01  # out of the radius of both
+    cur_uv = np.array([[51.0, 50.0], [50.0, 51.5], [49.0, 49.0], [21.0, 20.0], [80.0, 80.0]])
+    cur = fe.Features(cur_uv, cur_desc, np.full(5, 5.0), np.zeros(5, int))
+    idx, uv, cur_idx = fe.flow_matches(prev, cur, flow)
+    assert idx.tolist() == [0, 1] and cur_idx.tolist() == [1, -1]
+    np.testing.assert_allclose(uv, [[50.0, 51.5], [20.0, 20.0]])
+
+
+def test_pixel_jacobian_matches_finite_differences():
+    """refine_lm's closed-form d pixel / d xi (left perturbation) against central differences."""
+    X = np.random.default_rng(5).uniform([-4, -3, 2], [4, 3, 30], (20, 3))
+
+    def proj(T):
+        Y = X @ T[:3, :3].T + T[:3, 3]
+        return np.column_stack([K[0, 0] * Y[:, 0] / Y[:, 2] + K[0, 2], K[1, 1] * Y[:, 1] / Y[:, 2] + K[1, 2]])
+
+    num = np.stack([(proj(fe.se3_exp(e * 1e-6)) - proj(fe.se3_exp(-e * 1e-6))) / 2e-6 for e in np.eye(6)], axis=2)
+    np.testing.assert_allclose(fe.pixel_jacobian(K, X), num, rtol=1e-5, atol=1e-4)
+
+
 def test_moving_rule_on_hand_made_scene_flow():
     """A target moving 0.5 m per frame across the view is moving; the static world is not."""
     H, W = 120, 160
