@@ -39,7 +39,7 @@ def slam_bench(
     imu: str = "loose",
     progress: bool = True,
     limit: int | None = None,
-    read_ahead: bool = True,
+    read_ahead: int = 2,
 ) -> dict:
     from eval.bench import sequence_for
     from perception.slam.system import DynamicSLAM, SlamConfig, open_priors
@@ -113,14 +113,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--limit", type=int, help="only the first N frames of the sequence")
     p.add_argument("--quiet", action="store_true")
     p.add_argument(
-        "--no-read-ahead",
-        action="store_true",
-        help="read each frame and compute its stereo in the SLAM thread (the frames/s then excludes the reading)",
+        "--read-ahead",
+        type=int,
+        default=2,
+        help="frames read and prepared ahead on two threads (0: all in the SLAM thread; frames/s excludes reading)",
     )
     a = p.parse_args(argv)
-    r = slam_bench(
-        a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet, a.limit, not a.no_read_ahead
-    )
+    r = slam_bench(a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet, a.limit, a.read_ahead)
     pts = r["rss_mb"]
     marks = [pts[0], pts[len(pts) // 4], pts[len(pts) // 2], pts[-1]]
     print(

@@ -413,18 +413,20 @@ class DynamicSLAM:
         priors: PriorsSource | None,
         progress: bool = True,
         on_frame=None,
-        read_ahead: bool = True,
+        read_ahead: int = 2,
         limit: int | None = None,
     ) -> dict:
         """Every frame of a sequence in order; returns {"frames", "lost", "seconds", "fps"}.
 
-        read_ahead: a reader thread reads the frames in order (images, priors) and a worker thread
-        does the next frame's ``prepare`` work (stereo depth, features and their keypoint stereo,
-        with its own SGM and ORB) while frame k is tracked, so SGM, ORB and the PNG decoding, which
-        release the GIL, use the second core. (With the targets' stereo on that thread too it was
-        the slower one, by ~35 ms a frame; with two such threads the GIL slowed the tracking more
-        than they gained: slam_bench on 300 frames.) The results are the same
-        bytes as without; the frames/s then counts the time spent waiting for the workers too.
+        read_ahead: frames ahead of the one being tracked (0 or False: none). A reader thread
+        reads the frames in order (images, priors) and a worker thread does their ``prepare``
+        work in order (stereo depth, features and their keypoint stereo, with its own SGM and
+        ORB), a three-stage pipeline: with 2 ahead, frame k+2 is read while k+1 is prepared and k
+        tracked, so SGM, ORB and the PNG decoding, which release the GIL, use the second core.
+        (With the targets' stereo on the worker too it was the slower one, by ~35 ms a frame; with
+        two workers the GIL slowed the tracking more than they gained: slam_bench on 300 frames.)
+        The results are the same bytes as without; the frames/s then counts the time spent
+        waiting for the pipeline too.
         on_frame(k): called after each frame (slam_bench samples memory); limit: only the first
         frames."""
         n = min(seq.n, limit) if limit else seq.n
@@ -441,7 +443,7 @@ class DynamicSLAM:
             self._toc("read", t)
             return left, right, pri
 
-        ahead = 1 if read_ahead and n > 1 else 0
+        ahead = min(int(read_ahead), n) if n > 1 else 0
         local = threading.local()
 
         def work(read_future):
@@ -456,7 +458,7 @@ class DynamicSLAM:
             from concurrent.futures import ThreadPoolExecutor
 
             reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="slam-read")
-            workers = ThreadPoolExecutor(max_workers=ahead, thread_name_prefix="slam-prepare")
+            workers = ThreadPoolExecutor(max_workers=1, thread_name_prefix="slam-prepare")
 
         def submit(k):
             queue.append(workers.submit(work, reader.submit(read, k)))

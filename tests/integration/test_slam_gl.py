@@ -176,13 +176,14 @@ def test_read_ahead_thread_gives_the_same_run(seq_dir):
 
     seq = fmt.Sequence(seq_dir)
     runs = []
-    for read_ahead in (True, False):
+    for read_ahead in (2, 1, 0):
         src = open_priors(seq, "gt")
         slam = DynamicSLAM(seq.meta, SlamConfig(), imu=seq.imu())
         r = slam.run(seq, src, progress=False, read_ahead=read_ahead)
         src.close()
         assert r["frames"] == seq.n
         runs.append((np.array(slam.X), [list(row) for row in slam.rows.all()]))
-        assert ("wait" in slam.timing) == read_ahead
-    np.testing.assert_array_equal(runs[0][0], runs[1][0])
-    assert runs[0][1] == runs[1][1] and len(runs[0][1]) > 0
+        assert ("wait" in slam.timing) == (read_ahead > 0)
+    for other in runs[1:]:
+        np.testing.assert_array_equal(runs[0][0], other[0])
+        assert runs[0][1] == other[1] and len(other[1]) > 0
