@@ -454,8 +454,13 @@ class DynamicSLAM:
 
         reader = workers = None
         queue: deque = deque()
+        cv_threads = cv2.getNumThreads()
         if ahead:
             from concurrent.futures import ThreadPoolExecutor
+
+            # SGM's own parallel loop took the tracking thread's core: with OpenCV on one thread the
+            # pipeline ran 10.6 / 11.0 against 10.3 / 10.3 frames/s (slam_bench, 300 frames)
+            cv2.setNumThreads(1)
 
             reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="slam-read")
             workers = ThreadPoolExecutor(max_workers=1, thread_name_prefix="slam-prepare")
@@ -487,6 +492,7 @@ class DynamicSLAM:
             for pool in (workers, reader):
                 if pool is not None:
                     pool.shutdown(wait=True, cancel_futures=True)
+            cv2.setNumThreads(cv_threads)
         if bar is not None:
             bar.close()
         return self.result()
