@@ -182,6 +182,13 @@ class SlamConfig:
     # 0.006 / 0.005 / 0.004, urban 0.033 / 0.028 / 0.026 / 0.024, default 0.023 / 0.025 / 0.027 /
     # 0.027 (its target RMSE 0.32 / 0.33 / 0.33 / 0.43 m). The translation sigma hardly matters
     # (0.03 to 1 m, measured before the IMU gate: air-threat 0.185 to 0.146 m, the others within 1 mm)
+    # Session 11, with the sharper front end: 0.015 / 0.03 / 0.05 / 0.1 deg gave a median ATE over
+    # the 16 evaluation sequences (runs/evalset: the four scenarios, their own seeds and 10-12) of
+    # 8.2 / 5.5 / 5.2 / 5.0 mm (convoy seed 12: 8.6 / 4.7 / 3.7 / 3.3 mm; air-threat's median
+    # 69.6 / 72.4 / 75.3 / 80.0 mm); on 8 held-out sequences (seeds 13, 14) 0.015 / 0.03 / 0.05 gave
+    # 7.9 / 7.1 / 7.3 mm, better on 3, worse on 4: the gain did not hold, so the physical sigma stays.
+    # Weighing the pixel errors at their robust scale against it (vision then outweighs it ~100x)
+    # gave ground medians like 0.1 deg and air-threat 54-133 mm
     imu_prior_sigma_m: float = 0.05
     imu_prior_sigma_deg: float = 0.015
     # once the IMU is initialised its prediction of the frame's motion guards the visual fit:
