@@ -185,7 +185,7 @@ class SlamConfig:
     # Session 11, with the sharper front end: 0.015 / 0.03 / 0.05 / 0.1 deg gave a median ATE over
     # the 16 evaluation sequences (runs/evalset: the four scenarios, their own seeds and 10-12) of
     # 8.2 / 5.5 / 5.2 / 5.0 mm (convoy seed 12: 8.6 / 4.7 / 3.7 / 3.3 mm; air-threat's median
-    # 69.6 / 72.4 / 75.3 / 80.0 mm); on 8 held-out sequences (seeds 13, 14) 0.015 / 0.03 / 0.05 gave
+    # 69.6 / 72.4 / 75.3 / 80.6 mm); on 8 held-out sequences (seeds 13, 14) 0.015 / 0.03 / 0.05 gave
     # 7.9 / 7.1 / 7.3 mm, better on 3, worse on 4: the gain did not hold, so the physical sigma stays.
     # Weighing the pixel errors at their robust scale against it (vision then outweighs it ~100x)
     # gave ground medians like 0.1 deg and air-threat 54-133 mm
