@@ -310,3 +310,28 @@ def test_a_heading_search_turns_round_when_the_front_points_behind():
     assert abs(search.best - np.radians(240)) < 1e-9
     search.add_front(np.radians(60 + 30), 20.0)  # more evidence it is in front after all
     assert abs(search.best - np.radians(60)) < 1e-9
+
+
+def test_the_scene_z_buffer_keeps_the_nearest_point_of_each_cell():
+    """render()'s far-to-near write gives each cell its nearest point, as np.minimum.at would,
+    and render_cam() of the same points in the camera frame gives the same depths."""
+    from perception.slam.bodies import _Scene
+
+    mask, depth, T = _view(CENTRE, 0.3)
+    scene = _Scene(mask, depth, K, T, 4.0, VOXEL * CELL_VOXELS)
+    rng = np.random.default_rng(7)
+    P = CENTRE + rng.uniform(-3, 3, (4000, 3))  # many points to a cell
+    Z = scene.render(P)
+    Pc = (P - T[:3, 3]) @ T[:3, :3]
+    u = K[0, 0] * Pc[:, 0] / Pc[:, 2] + K[0, 2]
+    v = K[1, 1] * Pc[:, 1] / Pc[:, 2] + K[1, 2]
+    ci = np.floor((u - scene.x0 + 0.5) / scene.g).astype(int)
+    ri = np.floor((v - scene.y0 + 0.5) / scene.g).astype(int)
+    inside = (ci >= 0) & (ci < scene.wc) & (ri >= 0) & (ri < scene.hc)
+    ref = np.full(scene.hc * scene.wc, np.inf)
+    np.minimum.at(ref, ri[inside] * scene.wc + ci[inside], Pc[inside, 2])
+    ref = ref.reshape(scene.hc, scene.wc)
+    hit = np.isfinite(ref)
+    assert hit.sum() > 50
+    np.testing.assert_array_equal(Z[hit], ref[hit])  # cells a point fell in: the nearest one
+    np.testing.assert_allclose(scene.render_cam(Pc), Z)
