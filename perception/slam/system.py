@@ -63,7 +63,7 @@ from perception.slam.shapes import DEFAULT_OFFSETS, corrected_centre, load_offse
 from perception.stereo.refine import bbox, refine_mask_depth, refine_point_depth
 from perception.stereo.sgm import SGMStereo
 from sim import format as fmt
-from sim.geometry import inv_T, make_T
+from sim.geometry import inv_T, make_T, so3_log
 
 # a re-identification moves a lost track at most this far from its filter's prediction: after
 # seconds of coasting the filter's covariance lets a same-class neighbour tens of metres away
@@ -191,6 +191,12 @@ class SlamConfig:
     # gave ground medians like 0.1 deg and air-threat 54-133 mm
     imu_prior_sigma_m: float = 0.05
     imu_prior_sigma_deg: float = 0.015
+    # loose mode: the gyro's bias estimated from the visual rotations (a Kalman filter, _observe_
+    # gyro_bias); off, the prior carries the whole bias, up to ~0.02 deg a frame against its sigma.
+    # Opt-in (`bfm slam --gyro-bias`): median ATE over the 16 evaluation sequences 8.2 -> 4.8 mm
+    # (air-threat's median 69.6 -> 50.5 mm), but over the 8 held-out ones (seeds 13, 14) 7.9 -> 9.2
+    # mm, 4 better and 4 worse (their target RMSE median 0.83 -> 0.56 m)
+    gyro_bias: bool = False
     # once the IMU is initialised its prediction of the frame's motion guards the visual fit:
     # matches it misses by more than imu_gate_px are left out of PnP (moving points the masks
     # missed), and a visual motion more than imu_max_jump_m from it is refused (0 = off). The
@@ -353,6 +359,7 @@ class DynamicSLAM:
             self.imu = ImuStream(imu if imu is not None else {c: np.zeros(0) for c in fmt.IMU_COLUMNS})
             self.params = preint_params(noise)
         self.bias = None
+        self._bias_P = None  # loose mode's gyro bias covariance ((rad/s)^2), once estimated
         if self.tight:
             import gtsam
 
@@ -679,6 +686,7 @@ class DynamicSLAM:
         if T is None or inl.sum() < cfg.min_inliers:
             self.lost.append(k)
             return X_prev @ inv_T(guess)
+        T_vision = T  # the motion vision alone gives, before the IMU's prior pulls it
         if prior is not None:
             T = fe.refine_lm(self.K, P[inl], uv[inl], T, prior=prior)
         if self.imu_ready and cfg.imu_max_jump_m > 0 and (k - 1) not in self.lost:
@@ -689,6 +697,8 @@ class DynamicSLAM:
                 self.lost.append(k)
                 self.imu_refusals += 1
                 return X_prev @ inv_T(guess)
+        if self.imu_on and not self.tight and cfg.gyro_bias and (k - 1) not in self.lost:
+            self._observe_gyro_bias(k, T_vision, P[inl], uv[inl])
         X = X_prev @ inv_T(T)
         ok = inl & (cur_idx >= 0)  # inlier matches continue their landmark's track
         feats.track[cur_idx[ok]] = sub.track[idx[ok]]
@@ -770,6 +780,45 @@ class DynamicSLAM:
         guess = guess.copy()
         guess[:3, :3] = R_cb @ np.asarray(pim.deltaRij().matrix()).T @ R_cb.T
         return guess, (guess, np.diag([0.0] * 3 + [info_rot] * 3))
+
+    def _observe_gyro_bias(self, k: int, T_vision: np.ndarray, P: np.ndarray, uv: np.ndarray) -> None:
+        """Loose mode: a Kalman filter on the gyro's bias (constant plus its random walk), each
+        frame's visual rotation a measurement of it. With the estimate b_hat in the preintegration,
+        the gyro's rotation over the frame differs from the true one by about Exp(-(b - b_hat) dt).
+        The measurement's covariance is the visual rotation's, from the pose's Gauss-Newton
+        information at the pixel errors' robust scale (a far view's rotation, entangled with its
+        translation, counts for little), plus the gyro's white noise over the frame."""
+        import gtsam
+
+        dt = (self.t_ns[k] - self.t_ns[k - 1]) * 1e-9
+        if dt <= 0 or len(P) < self.cfg.min_inliers:
+            return
+        noise = self.meta.raw.get("imu_noise", {})
+        if self._bias_P is None:
+            self._bias_P = np.eye(3) * noise.get("gyro_bias_init_rad_s", 2e-3) ** 2
+        self._bias_P = self._bias_P + np.eye(3) * noise.get("gyro_bias_random_walk_rad_s2_sqrt_hz", 2e-5) ** 2 * dt
+        Xc = P @ T_vision[:3, :3].T + T_vision[:3, 3]
+        e = fe.reprojection_errors(self.K, P, uv, T_vision)
+        sig_px = max(float(np.median(e)) / 1.1774, 0.02)  # per axis, from the norm's median
+        J = fe.pixel_jacobian(self.K, Xc).reshape(-1, 6)
+        H = J.T @ J / sig_px**2
+        try:
+            cov_rot = np.linalg.inv(H)[3:, 3:]  # camera frame, rad^2
+        except np.linalg.LinAlgError:
+            return
+        R_cb = self.T_cam_body[:3, :3]
+        white = noise.get("gyro_noise_density_rad_s_sqrt_hz", 1.7e-4) ** 2 * dt
+        R_meas = (R_cb.T @ cov_rot @ R_cb + np.eye(3) * white) / dt**2  # (rad/s)^2
+        pim = self._preintegrated(k)
+        dR_vision = R_cb.T @ T_vision[:3, :3].T @ R_cb  # body k-1 -> body k, as the gyro's deltaRij
+        miss = -so3_log(np.asarray(pim.deltaRij().matrix()).T @ dR_vision) / dt  # b - b_hat (rad/s)
+        S = self._bias_P + R_meas
+        if float(miss @ np.linalg.solve(S, miss)) > 16.3:  # chi-square 3 dof, 99.9 %: a bad frame
+            return
+        G = self._bias_P @ np.linalg.inv(S)
+        b_hat = np.zeros(3) if self.bias is None else np.asarray(self.bias.gyroscope())
+        self.bias = gtsam.imuBias.ConstantBias(np.zeros(3), b_hat + G @ miss)
+        self._bias_P = (np.eye(3) - G) @ self._bias_P
 
     def _preintegrated(self, k: int):
         """The IMU preintegrated over frames k-1 -> k (computed once per interval)."""
@@ -1086,6 +1135,8 @@ class DynamicSLAM:
             "imu_initialised": self.imu_ready,
             "imu_window_optimisations": self.imu_windows,
             "imu_refused_visual_motions": self.imu_refusals,
+            # the last gyro bias estimate (rad/s, body frame; loose mode's or the window's), None without
+            "gyro_bias_rad_s": None if self.bias is None else [float(x) for x in np.asarray(self.bias.gyroscope())],
             "target_reidentifications": self.reids,
             "target_body_fits": self.body_fits,
             "target_measurements_gated": self.gated,

@@ -187,3 +187,16 @@ def test_read_ahead_thread_gives_the_same_run(seq_dir):
     for other in runs[1:]:
         np.testing.assert_array_equal(runs[0][0], other[0])
         assert runs[0][1] == other[1] and len(other[1]) > 0
+
+
+def test_loose_mode_estimates_the_gyro_bias_from_the_visual_rotations(long_seq, tmp_path):
+    """The simulated gyro carries a bias of a few mrad/s (gt/imu_bias.csv); loose mode's
+    estimate from the visual rotations comes within half of it over 24 frames (zero is 100 % off),
+    and with the estimator off there is none."""
+    gt = np.genfromtxt(long_seq / "gt/imu_bias.csv", delimiter=",", names=True)
+    b_true = np.array([gt["bgx"][-1], gt["bgy"][-1], gt["bgz"][-1]])
+    r = run_slam(long_seq, tmp_path / "on", "gt", SlamConfig(gyro_bias=True), progress=False)
+    b = np.array(r["gyro_bias_rad_s"])
+    assert np.linalg.norm(b - b_true) < np.linalg.norm(b_true) / 2, (b, b_true)  # measured: 0.34 of it
+    off = run_slam(long_seq, tmp_path / "off", "gt", SlamConfig(gyro_bias=False), progress=False)
+    assert off["gyro_bias_rad_s"] is None
