@@ -182,7 +182,8 @@ class SlamConfig:
     # 0.006 / 0.005 / 0.004, urban 0.033 / 0.028 / 0.026 / 0.024, default 0.023 / 0.025 / 0.027 /
     # 0.027 (its target RMSE 0.32 / 0.33 / 0.33 / 0.43 m). The translation sigma hardly matters
     # (0.03 to 1 m, measured before the IMU gate: air-threat 0.185 to 0.146 m, the others within 1 mm)
-    # Session 11, with the sharper front end: 0.015 / 0.03 / 0.05 / 0.1 deg gave a median ATE over
+    # Session 11, with the sharper front end (python -m eval.sweep --set imu_prior_sigma_deg=...,
+    # GT priors): 0.015 / 0.03 / 0.05 / 0.1 deg gave a median ATE over
     # the 16 evaluation sequences (runs/evalset: the four scenarios, their own seeds and 10-12) of
     # 8.2 / 5.5 / 5.2 / 5.0 mm (convoy seed 12: 8.6 / 4.7 / 3.7 / 3.3 mm; air-threat's median
     # 69.6 / 72.4 / 75.3 / 80.6 mm); on 8 held-out sequences (seeds 13, 14) 0.015 / 0.03 / 0.05 gave

@@ -36,3 +36,17 @@ def test_seed_summary_is_empty_for_single_runs():
 def test_unknown_variants_are_named(tmp_path):
     with pytest.raises(ValueError, match="unknown variants.*choose from"):
         run_bench(["default"], tmp_path / "r", variants=["full"], cache=tmp_path / "c", progress=False)
+
+
+def test_sweep_settings_are_slam_config_fields_with_json_values():
+    from eval.sweep import parse_settings
+
+    assert parse_settings(["imu_prior_sigma_deg=0.03", "gyro_bias=true", "backend=window"]) == {
+        "imu_prior_sigma_deg": 0.03,
+        "gyro_bias": True,
+        "backend": "window",
+    }
+    with pytest.raises(ValueError, match="not a SlamConfig field"):
+        parse_settings(["imu_sigma=1"])
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_settings(["gyro_bias"])

@@ -1,0 +1,106 @@
+"""SLAM over several sequences with one configuration: ATE and target scores per sequence and
+their medians, to compare SlamConfig settings on the same sequences.
+
+    python -m eval.sweep --seqs runs/evalset/* --out runs/sweep/NAME [--priors gt] [--set KEY=VALUE ...]
+
+``--set`` takes SlamConfig fields (JSON values: ``--set imu_prior_sigma_deg=0.03 gyro_bias=true``).
+Each sequence's run and its evaluation go to --out/<sequence name>/ (run output + eval.json); a
+sequence already evaluated there is not run again. Writes --out/sweep.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def parse_settings(pairs: list[str]) -> dict:
+    from dataclasses import fields
+
+    from perception.slam.system import SlamConfig
+
+    names = {f.name for f in fields(SlamConfig)}
+    out = {}
+    for p in pairs:
+        if "=" not in p:
+            raise ValueError(f"--set {p!r}: write KEY=VALUE, e.g. imu_prior_sigma_deg=0.03")
+        k, v = p.split("=", 1)
+        if k not in names:
+            raise ValueError(f"--set {k}: not a SlamConfig field (fields: {', '.join(sorted(names))})")
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def sweep(seqs: list[str | Path], out: str | Path, priors: str = "gt", settings: dict | None = None) -> dict:
+    from eval.evaluate import evaluate
+    from perception.slam.system import SlamConfig, run_slam
+    from sim.format import dumps_json
+
+    cfg = SlamConfig(**(settings or {})).resolved()
+    out = Path(out)
+    rows = []
+    for s in seqs:
+        o = out / Path(s).name
+        if not (o / "eval.json").exists():
+            run_slam(s, o, priors, cfg, progress=False, overwrite=True)
+            (o / "eval.json").write_text(dumps_json(evaluate(s, str(o), None)))
+        e = json.loads((o / "eval.json").read_text())
+        t = e["targets"]
+        rows.append(
+            {
+                "sequence": str(s),
+                "ate_rmse_m": e["agent"]["ate_rmse_m"],
+                "target_rmse_m": t["rmse_m"],
+                "idf1": t["idf1"],
+                "frames_lost": e["agent"]["frames_lost"],
+            }
+        )
+
+    def med(key):
+        v = [r[key] for r in rows if r[key] is not None]
+        return float(np.median(v)) if v else None
+
+    res = {
+        "priors": priors,
+        "settings": settings or {},
+        "sequences": rows,
+        "median_ate_rmse_m": med("ate_rmse_m"),
+        "median_target_rmse_m": med("target_rmse_m"),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sweep.json").write_text(json.dumps(res, indent=1) + "\n")
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m eval.sweep", description=__doc__.split("\n\n")[0])
+    p.add_argument("--seqs", nargs="+", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--priors", default="gt")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    a = p.parse_args(argv)
+    try:
+        settings = parse_settings(a.set)
+    except ValueError as e:
+        print(f"eval.sweep: {e}", file=sys.stderr)
+        return 2
+    r = sweep(a.seqs, a.out, a.priors, settings)
+    for row in r["sequences"]:
+        t = row["target_rmse_m"]
+        print(
+            f"{Path(row['sequence']).name:18s} ATE {row['ate_rmse_m'] * 1000:7.1f} mm  target "
+            + (f"{t:.3f} m" if t is not None else "-")
+        )
+    print(f"median ATE {r['median_ate_rmse_m'] * 1000:.1f} mm, median target RMSE {r['median_target_rmse_m']:.3f} m")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
