@@ -35,6 +35,7 @@ VARIANTS = {
     "static baseline": (None, {"mode": "static"}),
     "tight IMU (GT priors)": ("gt", {"imu": "tight"}),
     "no IMU": ("gt", {"imu": "off"}),
+    "no gyro bias": ("gt", {"gyro_bias": False}),
     "no flow": ("gt", {"use_flow": False}),
     "no masks": ("gt", {"use_masks": False}),
     "no mask margin": ("gt", {"mask_margin_px": 0}),

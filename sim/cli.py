@@ -206,7 +206,7 @@ def cmd_slam(a: argparse.Namespace) -> int:
         klt_warp=not a.no_klt_warp,
         point_stereo=not a.no_point_stereo,
         inlier_sigmas=0.0 if a.no_robust_inliers else SlamConfig.inlier_sigmas,
-        gyro_bias=a.gyro_bias,
+        gyro_bias=not a.no_gyro_bias,
         **({"body_templates": ""} if a.no_body_fit else {}),
         **({"far_depth_m": a.far_depth} if a.far_depth is not None else {}),
         **({"max_target_range_m": a.max_target_range} if a.max_target_range is not None else {}),
@@ -431,7 +431,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-robust-inliers", action="store_true", help="ablation: the pose's inliers by the RANSAC threshold alone"
     )
     sl.add_argument(
-        "--gyro-bias", action="store_true", help="loose IMU mode: estimate the gyro's bias from the visual rotations"
+        "--no-gyro-bias",
+        action="store_true",
+        help="ablation (loose IMU mode): no gyro bias estimated from the visual rotations",
     )
     sl.add_argument("--feed", metavar="HOST:PORT", help="publish a JSON line per frame to local subscribers")
     sl.add_argument("--overwrite", action="store_true")

@@ -196,9 +196,10 @@ def position_sigma_m(distance_m: float, fx: float, baseline_m: float, disparity_
 class CVFilter:
     """Constant-velocity Kalman filter of a target's centre (world, m and m/s)."""
 
-    def __init__(self, p0: np.ndarray, sigma0: float, accel_sigma: float = 2.0):
+    def __init__(self, p0: np.ndarray, sigma0: float, accel_sigma: float = 2.0, speed_sigma: float = 5.0):
         self.x = np.concatenate([p0, np.zeros(3)])
-        self.P = np.diag([sigma0**2] * 3 + [25.0] * 3)
+        self.P = np.diag([sigma0**2] * 3 + [speed_sigma**2] * 3)
+        self.speed_var = speed_sigma**2
         self.q = accel_sigma**2
         self.t = None
         self.predicted = None  # (F, x, P) of the last prediction, for the smoother
@@ -220,7 +221,7 @@ class CVFilter:
             self.predicted = (F, self.x.copy(), self.P.copy())
         self.t = t
         if moving and not getattr(self, "_was_moving", True):  # it started to move: free the velocity
-            self.P[3:, 3:] = np.eye(3) * 25.0
+            self.P[3:, 3:] = np.eye(3) * self.speed_var
         self._was_moving = moving is not False
         if moving is False:  # a static target: its velocity is zero, not merely small
             self.x[3:] = 0.0

@@ -135,6 +135,16 @@ class SlamConfig:
     # the global map's target states are smoothed backwards over this many later frames (fixed-lag
     # RTS, perception/slam/objects.py LagSmoother); 0 = the causal filter's states, as online
     target_lag: int = 15
+    # the targets' constant-velocity filters (objects.CVFilter): the white acceleration's sigma
+    # (m/s^2) and the sigma of a new track's velocity (m/s, started at zero). Session 12, target
+    # RMSE median / mean over the 16 evaluation and the 8 held-out sequences (GT priors, gyro bias
+    # on; `python -m eval.sweep --set target_accel_sigma=A target_speed_sigma=S`): 2 and 5 (these)
+    # 0.67 / 0.98 and 0.56 / 1.02 m; 4 and 5: 0.68 / 0.94, 0.58 / 1.00; 2 and 15: 0.74 / 0.96,
+    # 0.77 / 1.03; 4 and 15: 0.75 / 0.95, 0.76 / 1.03; 3 and 10: 0.81 / 0.97, 0.73 / 1.02. No
+    # setting wins on both; without the gyro bias 1 and 5 was worse everywhere (0.78 / 1.04, 0.88 /
+    # 1.14), and the smoother's lag 40 instead of 15 too (0.80 / 1.03, 0.85 / 1.15)
+    target_accel_sigma: float = 2.0
+    target_speed_sigma: float = 5.0
     # a new mask that no track's warped mask overlaps may still be a target seen before (after an
     # occlusion longer than the mask gap): it takes the track of the same class whose filter
     # predicts it within the chi-square gate, if that track was last seen at most this many frames ago
@@ -194,10 +204,15 @@ class SlamConfig:
     imu_prior_sigma_deg: float = 0.015
     # loose mode: the gyro's bias estimated from the visual rotations (a Kalman filter, _observe_
     # gyro_bias); off, the prior carries the whole bias, up to ~0.02 deg a frame against its sigma.
-    # Opt-in (`bfm slam --gyro-bias`): median ATE over the 16 evaluation sequences 8.2 -> 4.8 mm
-    # (air-threat's median 69.6 -> 50.5 mm), but over the 8 held-out ones (seeds 13, 14) 7.9 -> 9.2
-    # mm, 4 better and 4 worse (their target RMSE median 0.83 -> 0.56 m)
-    gyro_bias: bool = False
+    # Session 11: median ATE over the 16 evaluation sequences 8.2 -> 4.8 mm (air-threat's median
+    # 69.6 -> 50.5 mm), but over the 8 held-out ones (seeds 13, 14) 7.9 -> 9.2 mm, 4 better and 4
+    # worse, so it was opt-in. Session 12, all 24 together (GT priors, 60 frames, `python -m
+    # eval.sweep --set gyro_bias=true|false`): ATE better on 18, worse on 6, median 7.9 -> 7.0 mm,
+    # mean 22.5 -> 19.4 mm; target RMSE median 0.78 -> 0.56 m (convoy's 0.70 -> 0.46 m: a target
+    # 50 m away moves 0.26 m per 0.3 deg of heading); the camera's rotation drift over the 60
+    # frames falls from 0.3-1.1 deg to under 0.1 deg on the six convoy sequences (throwaway
+    # script). Hence on by default (`bfm slam --no-gyro-bias`: the prior carries the bias)
+    gyro_bias: bool = True
     # once the IMU is initialised its prediction of the frame's motion guards the visual fit:
     # matches it misses by more than imu_gate_px are left out of PnP (moving points the masks
     # missed), and a visual motion more than imu_max_jump_m from it is refused (0 = off). The
@@ -292,6 +307,9 @@ class SlamConfig:
                 f"far_depth_m ({self.far_depth_m}) must be >= max_depth_m ({self.max_depth_m}); "
                 "equal to it turns the far-point fallback off"
             )
+        for name in ("target_accel_sigma", "target_speed_sigma"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.imu_velocity_gain <= 1:
             raise ValueError(f"imu_velocity_gain must be in (0, 1], got {self.imu_velocity_gain}")
         if self.max_target_range_m < 0:
@@ -994,7 +1012,7 @@ class DynamicSLAM:
                     self.gated += 1
                     continue  # the track coasts on its prediction
             if track.filter is None:
-                track.filter = CVFilter(c, sigma)
+                track.filter = CVFilter(c, sigma, cfg.target_accel_sigma, cfg.target_speed_sigma)
             track.filter.update(t_s, c, sigma, bool(moving) if tests else None, cov=cov)
             track.hits += 1
             vel = self.object_velocity.pop(track.id, None)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -191,12 +192,15 @@ def test_read_ahead_thread_gives_the_same_run(seq_dir):
 
 def test_loose_mode_estimates_the_gyro_bias_from_the_visual_rotations(long_seq, tmp_path):
     """The simulated gyro carries a bias of a few mrad/s (gt/imu_bias.csv); loose mode's
-    estimate from the visual rotations comes within half of it over 24 frames (zero is 100 % off),
-    and with the estimator off there is none."""
+    estimate from the visual rotations (on by default) comes within half of it over 24 frames
+    (zero is 100 % off), and with the estimator off (`bfm slam --no-gyro-bias`) there is none."""
     gt = np.genfromtxt(long_seq / "gt/imu_bias.csv", delimiter=",", names=True)
     b_true = np.array([gt["bgx"][-1], gt["bgy"][-1], gt["bgz"][-1]])
-    r = run_slam(long_seq, tmp_path / "on", "gt", SlamConfig(gyro_bias=True), progress=False)
+    assert SlamConfig().gyro_bias
+    r = run_slam(long_seq, tmp_path / "on", "gt", SlamConfig(), progress=False)
     b = np.array(r["gyro_bias_rad_s"])
     assert np.linalg.norm(b - b_true) < np.linalg.norm(b_true) / 2, (b, b_true)  # measured: 0.34 of it
-    off = run_slam(long_seq, tmp_path / "off", "gt", SlamConfig(gyro_bias=False), progress=False)
-    assert off["gyro_bias_rad_s"] is None
+    off = tmp_path / "off"
+    assert main(["slam", "--seq", str(long_seq), "--out", str(off), "--priors", "gt", "--no-gyro-bias", "--quiet"]) == 0
+    meta = json.loads((off / "run.json").read_text())
+    assert meta["config"]["gyro_bias"] is False and meta["gyro_bias_rad_s"] is None

@@ -330,3 +330,14 @@ def test_a_negative_target_range_is_refused():
 
     with pytest.raises(ValueError, match="max_target_range_m"):
         SlamConfig(max_target_range_m=-1.0).resolved()
+
+
+def test_target_filter_settings_are_checked():
+    import pytest
+
+    for name in ("target_accel_sigma", "target_speed_sigma"):
+        with pytest.raises(ValueError, match=name):
+            SlamConfig(**{name: 0.0}).resolved()
+    f = CVFilter(np.zeros(3), 1.0, accel_sigma=3.0, speed_sigma=12.0)
+    np.testing.assert_allclose(np.diag(f.P), [1, 1, 1, 144, 144, 144])
+    assert f.q == 9.0
