@@ -1,6 +1,6 @@
 """Priors benchmark: accuracy on held-out generated data and ms/frame of each prior.
 
-    python -m eval.priors_bench --data DATASET --weights W.pt [--seqs SEQ ...] [--out DIR]
+    python -m eval.priors_bench --data DATASET --weights W.pt [--typer T.pt|none] [--seqs SEQ ...] [--out DIR]
 
 Segmentation on the dataset's test split (disjoint seeds): class accuracy over matched instances,
 mean / min / max mask IoU, per-class table, COCO segm mAP (and by object size) through
@@ -28,13 +28,16 @@ PAPER = {"class_accuracy": 0.918, "miou": 0.808, "map": 0.606}
 TARGET = {"class_accuracy": 0.95, "miou": 0.85, "map": 0.70}
 
 
-def run(data: Path | None, weights: Path | None, seqs: list[Path], out: Path, max_frames: int = 400) -> dict:
+def run(
+    data: Path | None, weights: Path | None, seqs: list[Path], out: Path, max_frames: int = 400, typer="default"
+) -> dict:
+    """typer: the type classifier's weights, "default" (the shipped one, where present) or None."""
     res: dict = {"machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores", "timing_ms_per_frame": {}}
     if data is not None and weights is not None:
         from perception.segmentation.infer import Segmenter
         from sim.dataset import sequences_of
 
-        seg = Segmenter(weights)
+        seg = Segmenter(weights, typer=typer)
         times = []
 
         def timed(rgb):
@@ -48,6 +51,7 @@ def run(data: Path | None, weights: Path | None, seqs: list[Path], out: Path, ma
         res["segmentation"] = s
         res["timing_ms_per_frame"]["segmentation"] = float(np.median(times))
         res["weights"] = str(weights)
+        res["typer"] = seg.info.get("typer")
         out.mkdir(parents=True, exist_ok=True)
         iou_curve_png(ious, out / "iou_curve.png", f"instance segmentation IoU, {len(ious)} matched test instances")
     if seqs:
@@ -113,10 +117,14 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, help="dataset of `bfm dataset` (its test split is scored)")
     ap.add_argument("--weights", type=Path, help="segmentation weights")
     ap.add_argument("--seqs", nargs="*", type=Path, default=[], help="full-modality sequences for flow and stereo")
+    ap.add_argument(
+        "--typer", default="default", help="type classifier weights (default: the shipped one; 'none': off)"
+    )
     ap.add_argument("--max-frames", type=int, default=400)
     ap.add_argument("--out", type=Path, default=Path("runs/bench"))
     a = ap.parse_args(argv)
-    print_report(run(a.data, a.weights, a.seqs, a.out, a.max_frames))
+    typer = None if a.typer == "none" else a.typer
+    print_report(run(a.data, a.weights, a.seqs, a.out, a.max_frames, typer))
     return 0
 
 

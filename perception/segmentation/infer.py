@@ -143,11 +143,20 @@ class Segmenter:
         mask_thresh: float = 0.5,
         overlap_iou: float = OVERLAP_IOU,
         rescore: bool = MASK_RESCORE,
+        typer: str | Path | None = "default",
     ):
+        """typer: the second-stage type classifier's weights (perception/segmentation/typer.py),
+        "default" for the shipped one where it is present, None for the detector's own classes."""
         if model is None:
             model, self.info = load_weights(weights, device)
         else:
             self.info = {}
+        from perception.segmentation.typer import DEFAULT_TYPER, Typer
+
+        if typer == "default":
+            typer = DEFAULT_TYPER if DEFAULT_TYPER.exists() else None
+        self.typer = Typer(typer) if typer is not None else None
+        self.info = {**self.info, "typer": str(typer) if typer is not None else None}
         self.model = model
         self.device = next(model.parameters()).device
         self.score_thresh = score_thresh
@@ -165,4 +174,12 @@ class Segmenter:
             out = self.model([x])[0]
         if was_training:
             self.model.train()
-        return to_labels(out, rgb.shape[:2], self.score_thresh, self.mask_thresh, self.overlap_iou, self.rescore)
+        labels, dets = to_labels(
+            out, rgb.shape[:2], self.score_thresh, self.mask_thresh, self.overlap_iou, self.rescore
+        )
+        if self.typer is not None and dets:
+            types = self.typer(rgb, {d["id"]: labels == d["id"] for d in dets})
+            for d in dets:
+                if d["id"] in types:
+                    d["class_id"] = types[d["id"]][0]
+        return labels, dets

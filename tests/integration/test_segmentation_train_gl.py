@@ -52,7 +52,7 @@ def test_train_resume_infer(tiny_data, tmp_path):
         train(cfg, seqs, out, resume=True, progress=False)
     model, info = load_weights(out / "model.pt", "cpu")
     assert info["step"] == 10 and info["preset"]["name"] == "cpu-small"
-    seg = Segmenter(model=model, score_thresh=0.0)
+    seg = Segmenter(model=model, score_thresh=0.0, typer=None)
     from sim import format as fmt
 
     rgb = fmt.Sequence(seqs[0]).rgb(0)
@@ -76,3 +76,34 @@ def test_raft_trains_on_gt_flow_and_loads(seq_dir, tmp_path):
     assert flow.shape == (480, 640, 2) and flow.dtype == np.float32
     with pytest.raises(FileNotFoundError, match="train-flow"):
         RAFTFlow(tmp_path / "missing.pt")
+
+
+def test_type_classifier_trains_reloads_and_types_the_detections(tiny_data, tmp_path):
+    import torch
+
+    from perception.segmentation.infer import Segmenter
+    from perception.segmentation.train import TrainConfig, train
+    from perception.segmentation.typer import Typer
+    from perception.segmentation.typer import train as train_typer
+    from sim import format as fmt
+    from sim.dataset import sequences_of
+
+    torch.set_num_threads(2)
+    info = train_typer(tiny_data, tmp_path / "typer", epochs=2, batch=8, frame_step=1)
+    assert info["train_crops"] > 0 and info["val_crops"] > 0 and len(info["history"]) == 2
+    assert 0.0 <= info["val_accuracy"] <= 1.0
+    assert list((tmp_path / "typer").glob("crops-train-*.npz"))  # the crops are cached for a rerun
+    t = Typer(tmp_path / "typer" / "typer.pt")
+    seq = fmt.Sequence(sequences_of(tiny_data, "train")[0])
+    rgb, inst = seq.rgb(0), seq.instance(0)
+    masks = {int(i): inst == i for i in np.unique(inst) if i}
+    types = t(rgb, masks)
+    assert set(types) == set(masks) and all(1 <= c <= 8 and 0 < p <= 1 for c, p in types.values())
+    # the segmenter's detections take the classifier's types (a few detector steps: any masks)
+    cfg = TrainConfig(steps=2, batch=2, lr=1e-3, warmup=1, log_every=1, checkpoint_every=2, data=str(tiny_data))
+    train(cfg, sequences_of(tiny_data, "train"), tmp_path / "det", progress=False)
+    seg = Segmenter(tmp_path / "det" / "model.pt", score_thresh=0.0, typer=tmp_path / "typer" / "typer.pt")
+    assert seg.info["typer"].endswith("typer.pt")
+    labels, dets = seg(rgb)
+    expect = t(rgb, {d["id"]: labels == d["id"] for d in dets})
+    assert [d["class_id"] for d in dets] == [expect[d["id"]][0] for d in dets]
