@@ -230,7 +230,7 @@ def accuracy(typer_net, crops: np.ndarray, labels: np.ndarray, batch: int = 512)
 def train(
     data: str | Path,
     out: str | Path,
-    epochs: int = 12,
+    epochs: int = 10,
     batch: int = 128,
     lr: float = 2e-3,
     frame_step: int = 4,
@@ -257,6 +257,7 @@ def train(
     loss_fn = torch.nn.CrossEntropyLoss(weight=w, label_smoothing=0.05)
     rng = np.random.default_rng(seed)
     history = []
+    acc, per = 0.0, {}
     t0 = time.time()
     for ep in range(epochs):
         net.train()
@@ -278,7 +279,6 @@ def train(
             f"epoch {ep + 1}/{epochs}: loss {tot / len(order):.3f}, val accuracy {acc:.3f} ({time.time() - t0:.0f} s)",
             file=sys.stderr,
         )
-    acc, per = accuracy(net, va_x, va_y)
     info = {
         "data": str(data),
         "frame_step": frame_step,
@@ -305,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", required=True, help="a `bfm dataset` folder (train / val / test)")
     ap.add_argument("--out", help="training output folder (typer.pt, train.json, cached crops)")
     ap.add_argument("--evaluate", metavar="WEIGHTS", help="score these weights on the val and test splits")
-    ap.add_argument("--epochs", type=int, default=12)
+    ap.add_argument("--epochs", type=int, default=10)
     ap.add_argument("--frame-step", type=int, default=4)
     ap.add_argument("--threads", type=int)
     a = ap.parse_args(argv)
