@@ -10,8 +10,9 @@ ground-truth instances of the training split) gives the type. The detector's mas
 scores are kept; the type becomes the classifier's. On the test split, scored on the detector's
 masks as `bfm priors` runs it (`python -m eval.priors_bench`, session 12): type accuracy 0.819 ->
 0.900 (MRAP 0.55 -> 0.78, truck 0.66 -> 0.89), COCO segm mAP 0.341 -> 0.377. Trained on the exact
-ground-truth silhouettes instead, it scored 0.94 on ground-truth crops but 0.72 on the detector's
-masks (their jeeps typed as transports): hence the blob.
+ground-truth silhouettes instead (before ``coarse_masks``; a throwaway script scored it on the
+detector's masks), it scored 0.94 on ground-truth crops but 0.72 on the detector's masks (their
+jeeps typed as transports): hence the blob.
 
     python -m perception.segmentation.typer --data runs/data/train-v3 --out runs/train/typer-v2 --epochs 10
     python -m perception.segmentation.typer --data runs/data/train-v3 --evaluate assets/models/typer.pt
