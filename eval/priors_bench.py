@@ -1,6 +1,7 @@
 """Priors benchmark: accuracy on held-out generated data and ms/frame of each prior.
 
-    python -m eval.priors_bench --data DATASET --weights W.pt [--typer T.pt|none] [--seqs SEQ ...] [--out DIR]
+    python -m eval.priors_bench --data DATASET --weights W.pt [--typer T.pt|none] [--refiner R.pt|none]
+        [--seqs SEQ ...] [--out DIR]
 
 Segmentation on the dataset's test split (disjoint seeds): class accuracy over matched instances,
 mean / min / max mask IoU, per-class table, COCO segm mAP (and by object size) through
@@ -29,15 +30,22 @@ TARGET = {"class_accuracy": 0.95, "miou": 0.85, "map": 0.70}
 
 
 def run(
-    data: Path | None, weights: Path | None, seqs: list[Path], out: Path, max_frames: int = 400, typer="default"
+    data: Path | None,
+    weights: Path | None,
+    seqs: list[Path],
+    out: Path,
+    max_frames: int = 400,
+    typer="default",
+    refiner="default",
 ) -> dict:
-    """typer: the type classifier's weights, "default" (the shipped one, where present) or None."""
+    """typer, refiner: the type classifier's and the mask refiner's weights, "default" (the shipped
+    ones, where present) or None (the detector's own classes and masks)."""
     res: dict = {"machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores", "timing_ms_per_frame": {}}
     if data is not None and weights is not None:
         from perception.segmentation.infer import Segmenter
         from sim.dataset import sequences_of
 
-        seg = Segmenter(weights, typer=typer)
+        seg = Segmenter(weights, typer=typer, refiner=refiner)
         times = []
 
         def timed(rgb):
@@ -52,6 +60,7 @@ def run(
         res["timing_ms_per_frame"]["segmentation"] = float(np.median(times))
         res["weights"] = str(weights)
         res["typer"] = seg.info.get("typer")
+        res["refiner"] = seg.info.get("refiner")
         out.mkdir(parents=True, exist_ok=True)
         iou_curve_png(ious, out / "iou_curve.png", f"instance segmentation IoU, {len(ious)} matched test instances")
     if seqs:
@@ -120,11 +129,13 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--typer", default="default", help="type classifier weights (default: the shipped one; 'none': off)"
     )
+    ap.add_argument("--refiner", default="default", help="mask refiner weights (default: the shipped one; 'none': off)")
     ap.add_argument("--max-frames", type=int, default=400)
     ap.add_argument("--out", type=Path, default=Path("runs/bench"))
     a = ap.parse_args(argv)
     typer = None if a.typer == "none" else a.typer
-    print_report(run(a.data, a.weights, a.seqs, a.out, a.max_frames, typer))
+    refiner = None if a.refiner == "none" else a.refiner
+    print_report(run(a.data, a.weights, a.seqs, a.out, a.max_frames, typer, refiner))
     return 0
 
 

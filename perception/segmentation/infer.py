@@ -144,9 +144,12 @@ class Segmenter:
         overlap_iou: float = OVERLAP_IOU,
         rescore: bool = MASK_RESCORE,
         typer: str | Path | None = "default",
+        refiner: str | Path | None = "default",
     ):
         """typer: the second-stage type classifier's weights (perception/segmentation/typer.py),
-        "default" for the shipped one where it is present, None for the detector's own classes."""
+        "default" for the shipped one where it is present, None for the detector's own classes.
+        refiner: the second-stage mask refiner's (perception/segmentation/refine.py), likewise;
+        None for the detector's own masks."""
         if model is None:
             model, self.info = load_weights(weights, device)
         else:
@@ -156,7 +159,16 @@ class Segmenter:
         if typer == "default":
             typer = DEFAULT_TYPER if DEFAULT_TYPER.exists() else None
         self.typer = Typer(typer) if typer is not None else None
-        self.info = {**self.info, "typer": str(typer) if typer is not None else None}
+        from perception.segmentation.refine import DEFAULT_REFINER, Refiner
+
+        if refiner == "default":
+            refiner = DEFAULT_REFINER if DEFAULT_REFINER.exists() else None
+        self.refiner = Refiner(refiner) if refiner is not None else None
+        self.info = {
+            **self.info,
+            "typer": str(typer) if typer is not None else None,
+            "refiner": str(refiner) if refiner is not None else None,
+        }
         self.model = model
         self.device = next(model.parameters()).device
         self.score_thresh = score_thresh
@@ -174,6 +186,13 @@ class Segmenter:
             out = self.model([x])[0]
         if was_training:
             self.model.train()
+        if self.refiner is not None:
+            # the detections that can be kept get their masks redrawn at the frame's resolution
+            keep = torch.nonzero(out["scores"] >= self.score_thresh)[:, 0]
+            if len(keep):
+                probs = out["masks"][keep, 0].detach().cpu().numpy()
+                ref = self.refiner(rgb, probs, out["boxes"][keep].detach().cpu().numpy())
+                out["masks"][keep, 0] = torch.from_numpy(ref).to(out["masks"].device)
         labels, dets = to_labels(
             out, rgb.shape[:2], self.score_thresh, self.mask_thresh, self.overlap_iou, self.rescore
         )

@@ -193,6 +193,17 @@ def cached_crops(data: Path, split: str, out: Path, frame_step: int, min_pixels:
     return c, y
 
 
+def dump_crops(path: str | Path, min_iou: float = 0.5, min_score: float = 0.5):
+    """(crops, labels) of a detector dump's detections that the evaluator would match (mask IoU
+    >= min_iou with their instance, score >= min_score): the detector's own masks."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no detector dump (python -m perception.segmentation.refine --dump)")
+    z = np.load(p)
+    ok = (z["iou"] >= min_iou) & (z["score"] >= min_score)
+    return z["typer_crops"][ok], z["labels"][ok].astype(np.int64)
+
+
 def _augment(batch: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Random shifts of up to PAD px, mirror images and brightness / contrast jitter."""
     n = len(batch)
@@ -238,7 +249,11 @@ def train(
     min_pixels: int = 20,
     seed: int = 0,
     threads: int | None = None,
+    det_dumps: tuple[Path, ...] = (),
+    init: str | Path | None = None,
 ) -> dict:
+    """det_dumps: detector dumps of perception/segmentation/refine.py (``dump-train.npz``) whose
+    crops of the detector's own masks join the ground truth's; init: weights to start from."""
     import torch
 
     if threads:
@@ -247,8 +262,14 @@ def train(
     data, out = Path(data), Path(out)
     tr_x, tr_y = cached_crops(data, "train", out, frame_step, min_pixels)
     va_x, va_y = cached_crops(data, "val", out, frame_step, min_pixels)
-    print(f"train crops {len(tr_y)}, val crops {len(va_y)}", file=sys.stderr)
+    n_gt = len(tr_y)
+    for p in det_dumps:
+        x, y = dump_crops(p)
+        tr_x, tr_y = np.concatenate([tr_x, x]), np.concatenate([tr_y, y])
+    print(f"train crops {len(tr_y)} ({n_gt} of the ground truth), val crops {len(va_y)}", file=sys.stderr)
     net = build_net()
+    if init is not None:
+        net.load_state_dict(Typer(init).net.state_dict())
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(tr_y) / batch))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.15)
@@ -282,6 +303,8 @@ def train(
         )
     info = {
         "data": str(data),
+        "det_dumps": [str(p) for p in det_dumps],
+        "init": str(init) if init is not None else None,
         "frame_step": frame_step,
         "min_pixels": min_pixels,
         "epochs": epochs,
@@ -309,20 +332,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=10)
     ap.add_argument("--frame-step", type=int, default=4)
     ap.add_argument("--threads", type=int)
+    ap.add_argument("--det-dump", nargs="*", default=[], help="detector dumps (refine.py --dump) to train on too")
+    ap.add_argument("--init", help="weights to start from")
+    ap.add_argument("--lr", type=float, default=2e-3, help="the one-cycle schedule's peak")
     a = ap.parse_args(argv)
     try:
         if a.evaluate:
             t = Typer(a.evaluate)
-            for split in ("val", "test"):
-                x, y = split_crops(Path(a.data) / split, a.frame_step, 20, progress=False)
+            sets = [(s, *split_crops(Path(a.data) / s, a.frame_step, 20, progress=False)) for s in ("val", "test")]
+            sets += [(f"detector masks {p}", *dump_crops(p)) for p in a.det_dump]
+            for name, x, y in sets:
                 acc, per = accuracy(t.net, x, y)
                 print(
-                    f"{split}: {len(y)} crops, accuracy {acc:.3f}; " + ", ".join(f"{k} {v:.2f}" for k, v in per.items())
+                    f"{name}: {len(y)} crops, accuracy {acc:.3f}; " + ", ".join(f"{k} {v:.2f}" for k, v in per.items())
                 )
             return 0
         if not a.out:
             ap.error("--out is required for training")
-        info = train(a.data, a.out, epochs=a.epochs, frame_step=a.frame_step, threads=a.threads)
+        info = train(
+            a.data,
+            a.out,
+            epochs=a.epochs,
+            frame_step=a.frame_step,
+            threads=a.threads,
+            det_dumps=tuple(Path(p) for p in a.det_dump),
+            init=a.init,
+            lr=a.lr,
+        )
         print(f"val accuracy {info['val_accuracy']:.3f}; weights {a.out}/typer.pt")
         return 0
     except (ValueError, FileNotFoundError) as e:

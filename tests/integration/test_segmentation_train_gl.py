@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -52,7 +53,7 @@ def test_train_resume_infer(tiny_data, tmp_path):
         train(cfg, seqs, out, resume=True, progress=False)
     model, info = load_weights(out / "model.pt", "cpu")
     assert info["step"] == 10 and info["preset"]["name"] == "cpu-small"
-    seg = Segmenter(model=model, score_thresh=0.0, typer=None)
+    seg = Segmenter(model=model, score_thresh=0.0, typer=None, refiner=None)
     from sim import format as fmt
 
     rgb = fmt.Sequence(seqs[0]).rgb(0)
@@ -107,3 +108,69 @@ def test_type_classifier_trains_reloads_and_types_the_detections(tiny_data, tmp_
     labels, dets = seg(rgb)
     expect = t(rgb, {d["id"]: labels == d["id"] for d in dets})
     assert [d["class_id"] for d in dets] == [expect[d["id"]][0] for d in dets]
+
+
+@pytest.fixture(scope="module")
+def detector_dumps(tiny_data, tmp_path_factory):
+    """The shipped detector run over the tiny dataset's train and val splits (refine.py --dump)."""
+    from perception.segmentation.refine import dump_split
+
+    out = tmp_path_factory.mktemp("dumps")
+    weights = Path(__file__).resolve().parents[2] / "assets" / "models" / "seg-cpu-small.pt"
+    for split in ("train", "val"):
+        dump_split(tiny_data / split, weights, 1, out / f"dump-{split}.npz", threads=2)
+    return out
+
+
+def test_mask_refiner_trains_on_the_detectors_masks_and_redraws_them(tiny_data, detector_dumps, tmp_path):
+    from perception.segmentation.infer import Segmenter
+    from perception.segmentation.refine import PAD, SIZE, Refiner, crop_affine, fit_crops
+    from perception.segmentation.refine import train as train_refiner
+    from sim import format as fmt
+    from sim.dataset import sequences_of
+
+    z = np.load(detector_dumps / "dump-train.npz")
+    assert len(z["labels"]) > 0 and not list(detector_dumps.glob("*.partial.npz"))
+    assert z["crops"].shape[1:] == (SIZE + 2 * PAD, SIZE + 2 * PAD, 5) and (z["iou"] >= 0.25).all()
+    assert set(z["labels"].tolist()) <= set(fmt.CLASSES) and (z["score"] >= 0.3).all()
+    # the exact mask's channel is the matched instance's: it overlaps the detector's mask
+    c = fit_crops(z["crops"])
+    assert all(((x[..., 3] >= 128) & (x[..., 4] >= 128)).any() for x in c)
+    info = train_refiner(
+        [detector_dumps / "dump-train.npz"], detector_dumps / "dump-val.npz", tmp_path, epochs=2, batch=8
+    )
+    assert len(info["history"]) == 2 and 0 <= info["val_crop_iou"] <= 1
+    weights = tmp_path / "refiner.pt"
+    ref = Refiner(weights)
+    seq = fmt.Sequence(sequences_of(tiny_data, "val")[0])
+    rgb = seq.rgb(0)
+    plain = Segmenter(Path(__file__).resolve().parents[2] / "assets" / "models" / "seg-cpu-small.pt", refiner=None)
+    seg = Segmenter(model=plain.model, refiner=weights, typer=None)
+    assert seg.info["refiner"] == str(weights) and ref.info["epochs"] == 2
+    labels, dets = seg(rgb)
+    assert labels.shape == rgb.shape[:2] and labels.dtype == np.uint16
+    for d in dets:  # each redrawn mask lies inside its box's crop
+        A = crop_affine(d["box_xyxy"])
+        v, u = np.nonzero(labels == d["id"])
+        cu, cv = A[0, 0] * u + A[0, 2], A[1, 1] * v + A[1, 2]
+        assert (cu > -1).all() and (cu < SIZE).all() and (cv > -1).all() and (cv < SIZE).all()
+
+
+def test_type_classifier_trains_on_the_detectors_masks_too(tiny_data, detector_dumps, tmp_path):
+    from perception.segmentation.typer import DEFAULT_TYPER, dump_crops
+    from perception.segmentation.typer import train as train_typer
+
+    x, y = dump_crops(detector_dumps / "dump-train.npz")
+    info = train_typer(
+        tiny_data,
+        tmp_path,
+        epochs=1,
+        batch=8,
+        frame_step=1,
+        det_dumps=(detector_dumps / "dump-train.npz",),
+        init=DEFAULT_TYPER,
+    )
+    gt = np.load(next(tmp_path.glob("crops-train-*.npz")))["labels"]
+    assert info["train_crops"] == len(gt) + len(y) and info["init"] == str(DEFAULT_TYPER)
+    with pytest.raises(FileNotFoundError, match="--dump"):
+        dump_crops(tmp_path / "missing.npz")
