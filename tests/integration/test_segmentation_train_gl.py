@@ -83,7 +83,6 @@ def test_type_classifier_trains_reloads_and_types_the_detections(tiny_data, tmp_
     import torch
 
     from perception.segmentation.infer import Segmenter
-    from perception.segmentation.train import TrainConfig, train
     from perception.segmentation.typer import Typer
     from perception.segmentation.typer import train as train_typer
     from sim import format as fmt
@@ -100,14 +99,17 @@ def test_type_classifier_trains_reloads_and_types_the_detections(tiny_data, tmp_
     masks = {int(i): inst == i for i in np.unique(inst) if i}
     types = t(rgb, masks)
     assert set(types) == set(masks) and all(1 <= c <= 8 and 0 < p <= 1 for c, p in types.values())
-    # the segmenter's detections take the classifier's types (a few detector steps: any masks)
-    cfg = TrainConfig(steps=2, batch=2, lr=1e-3, warmup=1, log_every=1, checkpoint_every=2, data=str(tiny_data))
-    train(cfg, sequences_of(tiny_data, "train"), tmp_path / "det", progress=False)
-    seg = Segmenter(tmp_path / "det" / "model.pt", score_thresh=0.0, typer=tmp_path / "typer" / "typer.pt")
+    # the segmenter's detections take the classifier's types (the shipped detector)
+    shipped = Path(__file__).resolve().parents[2] / "assets" / "models" / "seg-cpu-small.pt"
+    seg = Segmenter(shipped, typer=tmp_path / "typer" / "typer.pt", refiner=None)
     assert seg.info["typer"].endswith("typer.pt")
     labels, dets = seg(rgb)
-    expect = t(rgb, {d["id"]: labels == d["id"] for d in dets})
-    assert [d["class_id"] for d in dets] == [expect[d["id"]][0] for d in dets]
+    assert dets and all(1 <= d["class_id"] <= 8 for d in dets)
+    # the detections take whatever the classifier says, each of its own whole mask
+    seen = []
+    seg.typer = lambda rgb, masks: seen.append(masks) or {k: (5, 1.0) for k in masks}
+    labels, dets = seg(rgb)
+    assert [d["class_id"] for d in dets] == [5] * len(dets) and len(seen[0]) >= len(dets)
 
 
 @pytest.fixture(scope="module")

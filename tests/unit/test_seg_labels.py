@@ -62,3 +62,23 @@ def test_scores_are_ranked_by_mask_quality_too():
     labels, dets = to_labels(out, (H, W))
     assert [d["class_id"] for d in dets] == [8]
     assert abs(dets[0]["score"] - 0.36) < 1e-6
+
+
+def test_the_type_classifier_retypes_rescores_and_reranks_before_painting():
+    # two overlapping vehicles; the classifier doubts the first (p 0.5) and is sure of the second
+    out = _output([(0.9, 2, (10, 10, 30, 30)), (0.8, 8, (25, 10, 45, 30))])
+    seen = {}
+
+    def retype(masks):
+        seen.update({k: int(m.sum()) for k, m in masks.items()})
+        return {0: (7, 0.5), 1: (8, 1.0)}
+
+    labels, dets = to_labels(out, (H, W), retype=retype)
+    assert seen == {0: 400, 1: 400}  # it sees each whole mask, before painting
+    # 0.9 * 0.9 * 0.5 = 0.405 now ranks below 0.8 * 0.9 = 0.72: tag 1 is the truck, painted last
+    assert [(d["id"], d["class_id"]) for d in dets] == [(1, 8), (2, 7)]
+    assert abs(dets[0]["score"] - 0.72) < 1e-6 and abs(dets[1]["score"] - 0.405) < 1e-6
+    assert (labels == 1).sum() == 400 and (labels == 2).sum() == 300
+    # without its probability in the score, the order stays the detector's
+    labels, dets = to_labels(out, (H, W), retype=retype, type_rescore=False)
+    assert [(d["id"], d["class_id"]) for d in dets] == [(1, 7), (2, 8)]
