@@ -5,8 +5,12 @@ A detection's score is its class score times its mask's quality, the mean mask p
 the pixels it keeps (``MASK_RESCORE``; the class score alone decides which detections are kept).
 Instances are painted in ascending score, so where masks overlap the most confident one wins;
 tags are 1..N in descending score. A mask that mostly repeats a more confident one (IoU above
-``OVERLAP_IOU``, whatever the class) is dropped first. A weights file (``torch.save`` of
-{"preset", "state_dict", ...}) is what `bfm train-seg` writes and what ships in ``assets/models/``.
+``OVERLAP_IOU``, whatever the class) is dropped first. Two second stages run by default where
+their weights ship: the mask refiner (refine.py) redraws each detection's mask from a
+full-resolution crop before all this, and the type classifier (typer.py) then types each kept
+detection from its whole mask, its probability joining the score (``TYPE_RESCORE``). A weights
+file (``torch.save`` of {"preset", "state_dict", ...}) is what `bfm train-seg` writes and what
+ships in ``assets/models/``.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ MASK_RESCORE = True
 # probability of the type it gives: the detector's class score is that of the class it chose, which
 # the classifier may have changed. Test split, 400 frames, with refiner.pt and typer.pt (a
 # throwaway script on cached detections): segm mAP 0.640 -> 0.652, mAP@.5 0.798 -> 0.812; the
-# square root of the probability 0.650. VAL_PLACEHOLDER
+# square root of the probability 0.650. Val split, 400 frames: 0.625 -> 0.638.
 TYPE_RESCORE = True
 
 
