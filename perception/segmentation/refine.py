@@ -8,7 +8,9 @@ This stage cuts each detection's box, grown by ``MARGIN`` a side, from the 640x4
 resizes it to ``SIZE`` x ``SIZE`` pixels (each axis on its own), with the detector's mask
 probability as a fourth channel. A small U-Net (``build_net``) draws the mask again there, and the
 result is pasted back into the frame through the inverse of the same affine map. Boxes, scores
-and classes are the detector's.
+and classes are the detector's. On the test split (`python -m eval.priors_bench`, session 13, with
+the type classifier): mean mask IoU over matched instances 0.780 -> 0.892, COCO segm mAP 0.377 ->
+0.656 (small objects 0.235 -> 0.538); assets/models/refiner.md has the rest.
 
 It is trained on the detector's own masks: ``python -m perception.segmentation.refine --data DIR
 --dump`` runs the detector over every ``--frame-step``-th frame of the train and val splits and
@@ -99,7 +101,7 @@ def to_tensor(crops: np.ndarray):
 
 def build_net():
     """A small U-Net: 4 -> 16 -> 32 -> 64 -> 96 channels down to SIZE / 8, back up with the skips
-    (52 MFLOP a crop); one logit per pixel, added to the logit of the detector's mask (a
+    (about 50 MFLOP a crop); one logit per pixel, added to the logit of the detector's mask (a
     correction of it)."""
     import torch
     import torch.nn as nn
@@ -325,7 +327,9 @@ def train(
     lr: float = 3e-3,
     seed: int = 0,
     threads: int | None = None,
+    init: str | Path | None = None,
 ) -> dict:
+    """init: refiner weights to start from (a fine-tuning run)."""
     import torch
     import torch.nn.functional as F
 
@@ -337,6 +341,8 @@ def train(
     va = fit_crops(np.load(val_dump)["crops"])
     print(f"train crops {len(tr)}, val crops {len(va)}", file=sys.stderr)
     net = build_net()
+    if init is not None:
+        net.load_state_dict(Refiner(init).net.state_dict())
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(tr) / batch))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.15)
@@ -373,6 +379,7 @@ def train(
     info = {
         "dumps": [str(p) for p in dumps],
         "val_dump": str(val_dump),
+        "init": str(init) if init is not None else None,
         "epochs": epochs,
         "batch": batch,
         "lr": lr,
@@ -399,6 +406,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frame-step", type=int, default=8, help="every n-th frame of the train split (--dump)")
     ap.add_argument("--epochs", type=int, default=12)
     ap.add_argument("--threads", type=int)
+    ap.add_argument("--init", help="refiner weights to start from")
+    ap.add_argument("--lr", type=float, default=3e-3, help="the one-cycle schedule's peak")
+    ap.add_argument("--dumps", nargs="*", help="train on these dumps (default: OUT/dump-train.npz)")
+    ap.add_argument("--val-dump", help="validate on this dump (default: OUT/dump-val.npz)")
     a = ap.parse_args(argv)
     out = Path(a.out)
     try:
@@ -408,11 +419,12 @@ def main(argv: list[str] | None = None) -> int:
                 r = dump_split(Path(a.data) / split, Path(a.seg_weights), step, out / f"dump-{split}.npz", a.threads)
                 print(f"{split}: {len(r['labels'])} detections dumped")
             return 0
-        dumps = [out / "dump-train.npz"]
-        for p in [*dumps, out / "dump-val.npz"]:
+        dumps = [Path(p) for p in a.dumps] if a.dumps else [out / "dump-train.npz"]
+        val = Path(a.val_dump) if a.val_dump else out / "dump-val.npz"
+        for p in [*dumps, val]:
             if not p.exists():
                 raise FileNotFoundError(f"{p}: no detector dump (run with --dump first)")
-        info = train(dumps, out / "dump-val.npz", out, epochs=a.epochs, threads=a.threads)
+        info = train(dumps, val, out, epochs=a.epochs, lr=a.lr, threads=a.threads, init=a.init)
         print(f"val crop IoU {info['val_crop_iou']:.4f} (detector {info['val_crop_iou_detector']:.4f})")
         print(f"weights {out}/refiner.pt")
         return 0
