@@ -153,6 +153,16 @@ def to_labels(
     return labels, dets
 
 
+def _named(path: str | Path | None) -> str | None:
+    """A weights file as the priors' settings record it: relative to the repository when inside
+    it, so that the same run on another checkout writes the same bytes."""
+    if path is None:
+        return None
+    root = Path(__file__).resolve().parents[2]
+    p = Path(path).resolve()
+    return str(p.relative_to(root)) if p.is_relative_to(root) else str(path)
+
+
 class Segmenter:
     """Callable: rgb uint8 (H, W, 3) -> (labels uint16 (H, W), detections)."""
 
@@ -187,11 +197,7 @@ class Segmenter:
         if refiner == "default":
             refiner = DEFAULT_REFINER if DEFAULT_REFINER.exists() else None
         self.refiner = Refiner(refiner) if refiner is not None else None
-        self.info = {
-            **self.info,
-            "typer": str(typer) if typer is not None else None,
-            "refiner": str(refiner) if refiner is not None else None,
-        }
+        self.info = {**self.info, "typer": _named(typer), "refiner": _named(refiner)}
         self.model = model
         self.device = next(model.parameters()).device
         self.score_thresh = score_thresh

@@ -6,8 +6,9 @@ time (the other classes 82-99 %). This stage looks again at each instance in the
 the mask's bounding box, squared and padded by a fifth, is cut from the image and resized to
 ``CROP`` pixels, with the mask (smoothed into a blob like the detector's, ``coarse_masks``) as a
 fourth channel, and a small CNN (four conv stages, 0.43 M parameters, trained from scratch on the
-ground-truth instances of the training split) gives the type. The detector's masks, boxes and
-scores are kept; the type becomes the classifier's. On the test split, scored on the detector's
+ground-truth instances of the training split) gives the type. The detector's masks and boxes
+are kept; the type becomes the classifier's, and (since session 13, infer.TYPE_RESCORE) the score
+is multiplied by its probability. On the test split, scored on the detector's
 masks as `bfm priors` runs it (`python -m eval.priors_bench`, session 12): type accuracy 0.819 ->
 0.900 (MRAP 0.55 -> 0.78, truck 0.66 -> 0.89), COCO segm mAP 0.341 -> 0.377. Trained on the exact
 ground-truth silhouettes instead (before ``coarse_masks``; a throwaway script scored it on the
@@ -16,6 +17,10 @@ jeeps typed as transports): hence the blob.
 
     python -m perception.segmentation.typer --data runs/data/train-v3 --out runs/train/typer-v2 --epochs 10
     python -m perception.segmentation.typer --data runs/data/train-v3 --evaluate assets/models/typer.pt
+
+The shipped weights were then fine-tuned on the detector's own masks too (``--det-dump`` of
+refine.py's dump, ``--init``; assets/models/typer.md, run 2): on the val split's detections 0.837
+-> 0.903, and in the bench with the mask refiner 0.935 -> 0.943.
 
 Training reads every ``--frame-step``-th frame of the train split (crops cached in --out), and
 scores the val split after each epoch; the weights are small enough to ship in assets/models/.

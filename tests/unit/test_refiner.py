@@ -86,3 +86,11 @@ def test_a_missing_or_foreign_weights_file_is_refused_with_the_fix(tmp_path):
     torch.save({"state_dict": {}}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a bfm mask refiner"):
         Refiner(tmp_path / "other.pt")
+
+
+def test_the_shipped_weights_are_recorded_relative_to_the_repository(tmp_path):
+    from perception.segmentation.infer import _named
+    from perception.segmentation.refine import DEFAULT_REFINER
+
+    assert _named(DEFAULT_REFINER) == "assets/models/refiner.pt"  # the same bytes on any checkout
+    assert _named(tmp_path / "r.pt") == str(tmp_path / "r.pt") and _named(None) is None
