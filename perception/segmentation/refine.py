@@ -181,13 +181,22 @@ class Refiner:
 
 
 # --------------------------------------------------------------------------- data and training
-def dump_split(split_dir: Path, weights: Path, frame_step: int, out_file: Path, threads: int | None = None) -> dict:
+def dump_split(
+    split_dir: Path,
+    weights: Path,
+    frame_step: int,
+    out_file: Path,
+    threads: int | None = None,
+    refiner: str | Path | None = None,
+) -> dict:
     """Run the detector over every ``frame_step``-th frame of the split and save, for each
     detection of score >= SCORE_MIN matched to a ground-truth instance (mask IoU >= MATCH_IOU):
     ``crops`` (N, S+2P, S+2P, 5) uint8 (RGB, the detector's mask probability, the instance's exact
     mask), ``typer_crops`` (N, ., ., 4) (perception/segmentation/typer.py's crop of the detector's
     mask), ``labels`` (GT class), ``det_class``, ``score`` and ``iou`` (the detector's mask against
-    the instance's). Resumable: sequences already done are kept in ``out_file``.partial.npz."""
+    the instance's). Resumable: sequences already done are kept in ``out_file``.partial.npz.
+    With ``refiner`` (weights), the masks that are matched, scored and cut for the type classifier
+    are the refined ones, as the segmenter would give them; ``crops`` keep the detector's own."""
     import torch
 
     from perception.segmentation.infer import load_weights
@@ -199,6 +208,7 @@ def dump_split(split_dir: Path, weights: Path, frame_step: int, out_file: Path, 
     if not seqs:
         raise ValueError(f"{split_dir}: no sequences (make a dataset with `bfm dataset`)")
     model, _ = load_weights(weights, "cpu")
+    ref = Refiner(refiner) if refiner is not None else None
     keys = ("crops", "typer_crops", "labels", "det_class", "score", "iou")
     part = out_file.with_suffix(".partial.npz")
     acc: dict[str, list] = {k: [] for k in keys}
@@ -222,9 +232,12 @@ def dump_split(split_dir: Path, weights: Path, frame_step: int, out_file: Path, 
             n_frames += 1
             scores = o["scores"].numpy()
             ids = [int(v) for v in np.unique(inst[inst > 0]) if int(v) in cls]
-            for k in np.flatnonzero(scores >= SCORE_MIN):
-                prob = o["masks"][k, 0].numpy()
-                m = prob >= 0.5
+            cand = np.flatnonzero(scores >= SCORE_MIN)
+            probs = o["masks"][cand, 0].numpy()
+            drawn = ref(rgb, probs, o["boxes"][cand].numpy()) if ref is not None and len(cand) else probs
+            for j, k in enumerate(cand):
+                prob = probs[j]
+                m = drawn[j] >= 0.5
                 if not m.any() or not ids:
                     continue
                 hit = inst[m]
@@ -404,6 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dump", action="store_true", help="run the detector over the train and val splits first")
     ap.add_argument("--seg-weights", default="assets/models/seg-cpu-small.pt", help="the detector (for --dump)")
     ap.add_argument("--frame-step", type=int, default=8, help="every n-th frame of the train split (--dump)")
+    ap.add_argument("--dump-refiner", help="with --dump: the typer crops of these refiner weights' masks")
     ap.add_argument("--epochs", type=int, default=12)
     ap.add_argument("--threads", type=int)
     ap.add_argument("--init", help="refiner weights to start from")
@@ -416,7 +430,14 @@ def main(argv: list[str] | None = None) -> int:
         if a.dump:
             out.mkdir(parents=True, exist_ok=True)
             for split, step in (("val", 2), ("train", a.frame_step)):
-                r = dump_split(Path(a.data) / split, Path(a.seg_weights), step, out / f"dump-{split}.npz", a.threads)
+                r = dump_split(
+                    Path(a.data) / split,
+                    Path(a.seg_weights),
+                    step,
+                    out / f"dump-{split}.npz",
+                    a.threads,
+                    a.dump_refiner,
+                )
                 print(f"{split}: {len(r['labels'])} detections dumped")
             return 0
         dumps = [Path(p) for p in a.dumps] if a.dumps else [out / "dump-train.npz"]

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 pytestmark = pytest.mark.gl
+SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "models" / "seg-cpu-small.pt"
 
 
 @pytest.fixture(scope="module")
@@ -100,8 +101,7 @@ def test_type_classifier_trains_reloads_and_types_the_detections(tiny_data, tmp_
     types = t(rgb, masks)
     assert set(types) == set(masks) and all(1 <= c <= 8 and 0 < p <= 1 for c, p in types.values())
     # the segmenter's detections take the classifier's types (the shipped detector)
-    shipped = Path(__file__).resolve().parents[2] / "assets" / "models" / "seg-cpu-small.pt"
-    seg = Segmenter(shipped, typer=tmp_path / "typer" / "typer.pt", refiner=None)
+    seg = Segmenter(SHIPPED, typer=tmp_path / "typer" / "typer.pt", refiner=None)
     assert seg.info["typer"].endswith("typer.pt")
     labels, dets = seg(rgb)
     assert dets and all(1 <= d["class_id"] <= 8 for d in dets)
@@ -118,9 +118,8 @@ def detector_dumps(tiny_data, tmp_path_factory):
     from perception.segmentation.refine import dump_split
 
     out = tmp_path_factory.mktemp("dumps")
-    weights = Path(__file__).resolve().parents[2] / "assets" / "models" / "seg-cpu-small.pt"
     for split in ("train", "val"):
-        dump_split(tiny_data / split, weights, 1, out / f"dump-{split}.npz", threads=2)
+        dump_split(tiny_data / split, SHIPPED, 1, out / f"dump-{split}.npz", threads=2)
     return out
 
 
@@ -146,11 +145,16 @@ def test_mask_refiner_trains_on_the_detectors_masks_and_redraws_them(tiny_data, 
     ref = Refiner(weights)
     seq = fmt.Sequence(sequences_of(tiny_data, "val")[0])
     rgb = seq.rgb(0)
-    plain = Segmenter(Path(__file__).resolve().parents[2] / "assets" / "models" / "seg-cpu-small.pt", refiner=None)
+    plain = Segmenter(SHIPPED, refiner=None)
     seg = Segmenter(model=plain.model, refiner=weights, typer=None)
     assert seg.info["refiner"] == str(weights) and ref.info["epochs"] == 2
     labels, dets = seg(rgb)
     assert labels.shape == rgb.shape[:2] and labels.dtype == np.uint16
+    # a dump matched and cut for the type classifier on the refined masks
+    from perception.segmentation.refine import dump_split
+
+    r = dump_split(tiny_data / "val", SHIPPED, 1, tmp_path / "d2.npz", 2, refiner=weights)
+    assert len(r["labels"]) > 0 and r["crops"].shape[1:] == z["crops"].shape[1:] and (r["iou"] >= 0.25).all()
     for d in dets:  # each redrawn mask lies inside its box's crop
         A = crop_affine(d["box_xyxy"])
         v, u = np.nonzero(labels == d["id"])
