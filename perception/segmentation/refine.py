@@ -32,6 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from perception.segmentation.typer import augment_crops, load_stage
 from sim import format as fmt
 
 SIZE = 48  # network input and output, px a side
@@ -141,17 +142,10 @@ class Refiner:
     """Callable: (rgb, mask probabilities (N, H, W), boxes (N, 4)) -> refined probabilities (N, H, W)."""
 
     def __init__(self, weights: str | Path = DEFAULT_REFINER):
-        import torch
 
-        p = Path(weights)
-        if not p.exists():
-            raise FileNotFoundError(
-                f"{p}: no mask refiner weights (train them: python -m {__name__} --data DIR --out DIR --dump, "
-                "then without --dump)"
-            )
-        blob = torch.load(p, map_location="cpu", weights_only=False)
-        if blob.get("format") != FORMAT:
-            raise ValueError(f"{p}: not a bfm mask refiner (format {blob.get('format')!r})")
+        blob = load_stage(
+            weights, FORMAT, "mask refiner", f"python -m {__name__} --data DIR --out DIR --dump, then without --dump"
+        )
         self.net = build_net()
         self.net.load_state_dict(blob["state_dict"])
         self.net.eval()
@@ -294,22 +288,6 @@ def fit_crops(crops: np.ndarray) -> np.ndarray:
     return out
 
 
-def _augment(batch: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Random shifts of up to PAD px (the box's jitter), mirror images, brightness / contrast."""
-    n = len(batch)
-    out = np.empty((n, SIZE, SIZE, batch.shape[3]), np.uint8)
-    dx, dy = rng.integers(0, 2 * PAD + 1, n), rng.integers(0, 2 * PAD + 1, n)
-    flip = rng.random(n) < 0.5
-    gain, bias = rng.uniform(0.75, 1.25, n), rng.uniform(-25, 25, n)
-    for k in range(n):
-        c = batch[k, dy[k] : dy[k] + SIZE, dx[k] : dx[k] + SIZE]
-        if flip[k]:
-            c = c[:, ::-1]
-        rgb = np.clip(c[..., :3].astype(np.float32) * gain[k] + bias[k], 0, 255).astype(np.uint8)
-        out[k] = np.concatenate([rgb, c[..., 3:]], axis=2)
-    return out
-
-
 def crop_ious(net, crops: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """(the detector's, the refiner's) mask IoU against the exact mask, per central crop."""
     import torch
@@ -368,7 +346,7 @@ def train(
         order = rng.permutation(len(tr))
         tot = 0.0
         for i in range(0, len(order), batch):
-            c = _augment(tr[order[i : i + batch]], rng)
+            c = augment_crops(tr[order[i : i + batch]], SIZE, PAD, rng)
             x = to_tensor(c)
             y = torch.from_numpy(c[..., 4] >= 128).float()
             logit = net(x)[:, 0]

@@ -115,20 +115,27 @@ def build_net():
     )
 
 
+def load_stage(weights: str | Path, fmt: str, what: str, train: str) -> dict:
+    """The saved blob of a second-stage network ({"format", "state_dict", "info"}); a missing file
+    or one of another format is refused with the command that trains one."""
+    import torch
+
+    p = Path(weights)
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no {what} weights (train them: {train})")
+    blob = torch.load(p, map_location="cpu", weights_only=False)
+    if not isinstance(blob, dict) or blob.get("format") != fmt:
+        got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
+        raise ValueError(f"{p}: not a bfm {what} (format {got!r})")
+    return blob
+
+
 class Typer:
     """Callable: (rgb, {tag: mask}) -> {tag: (class id, probability)}."""
 
     def __init__(self, weights: str | Path = DEFAULT_TYPER):
-        import torch
 
-        p = Path(weights)
-        if not p.exists():
-            raise FileNotFoundError(
-                f"{p}: no type classifier weights (train them: python -m {__name__} --data DIR --out DIR)"
-            )
-        blob = torch.load(p, map_location="cpu", weights_only=False)
-        if blob.get("format") != "bfm-typer-1":
-            raise ValueError(f"{p}: not a bfm type classifier (format {blob.get('format')!r})")
+        blob = load_stage(weights, "bfm-typer-1", "type classifier", f"python -m {__name__} --data DIR --out DIR")
         self.net = build_net()
         self.net.load_state_dict(blob["state_dict"])
         self.net.eval()
@@ -209,15 +216,17 @@ def dump_crops(path: str | Path, min_iou: float = 0.5, min_score: float = 0.5):
     return z["typer_crops"][ok], z["labels"][ok].astype(np.int64)
 
 
-def _augment(batch: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Random shifts of up to PAD px, mirror images and brightness / contrast jitter."""
+def augment_crops(batch: np.ndarray, size: int, pad: int, rng: np.random.Generator) -> np.ndarray:
+    """Random shifts of up to ``pad`` px (the central ``size`` of crops cut at size + 2 pad),
+    mirror images and brightness / contrast jitter of the RGB; the other channels (masks) follow
+    the shifts and mirrors. Shared with the mask refiner (refine.py)."""
     n = len(batch)
-    out = np.empty((n, CROP, CROP, 4), np.uint8)
-    dx, dy = rng.integers(0, 2 * PAD + 1, n), rng.integers(0, 2 * PAD + 1, n)
+    out = np.empty((n, size, size, batch.shape[3]), np.uint8)
+    dx, dy = rng.integers(0, 2 * pad + 1, n), rng.integers(0, 2 * pad + 1, n)
     flip = rng.random(n) < 0.5
     gain, bias = rng.uniform(0.75, 1.25, n), rng.uniform(-25, 25, n)
     for k in range(n):
-        c = batch[k, dy[k] : dy[k] + CROP, dx[k] : dx[k] + CROP]
+        c = batch[k, dy[k] : dy[k] + size, dx[k] : dx[k] + size]
         if flip[k]:
             c = c[:, ::-1]
         rgb = np.clip(c[..., :3].astype(np.float32) * gain[k] + bias[k], 0, 255).astype(np.uint8)
@@ -292,7 +301,7 @@ def train(
         tot = 0.0
         for i in range(0, len(order), batch):
             idx = order[i : i + batch]
-            x = to_tensor(coarse_masks(_augment(tr_x[idx], rng), rng))
+            x = to_tensor(coarse_masks(augment_crops(tr_x[idx], CROP, PAD, rng), rng))
             y = torch.from_numpy(tr_y[idx] - 1)
             loss = loss_fn(net(x), y)
             opt.zero_grad()
