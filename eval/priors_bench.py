@@ -1,7 +1,7 @@
 """Priors benchmark: accuracy on held-out generated data and ms/frame of each prior.
 
     python -m eval.priors_bench --data DATASET --weights W.pt [--typer T.pt|none] [--refiner R.pt|none]
-        [--seqs SEQ ...] [--out DIR]
+        [--single-pass] [--seqs SEQ ...] [--out DIR]
 
 Segmentation on the dataset's test split (disjoint seeds): class accuracy over matched instances,
 mean / min / max mask IoU, per-class table, COCO segm mAP (and by object size) through
@@ -37,15 +37,18 @@ def run(
     max_frames: int = 400,
     typer="default",
     refiner="default",
+    mirror: bool = True,
 ) -> dict:
     """typer, refiner: the type classifier's and the mask refiner's weights, "default" (the shipped
-    ones, where present) or None (the detector's own classes and masks)."""
+    ones, where present) or None (the detector's own classes and masks). mirror: False for the
+    detector's single pass at class score 0.5 (the Segmenter before its mirror pass)."""
     res: dict = {"machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores", "timing_ms_per_frame": {}}
     if data is not None and weights is not None:
         from perception.segmentation.infer import Segmenter
         from sim.dataset import sequences_of
 
-        seg = Segmenter(weights, typer=typer, refiner=refiner)
+        kw = {} if mirror else {"mirror": False, "score_thresh": 0.5}
+        seg = Segmenter(weights, typer=typer, refiner=refiner, **kw)
         times = []
 
         def timed(rgb):
@@ -61,6 +64,7 @@ def run(
         res["weights"] = str(weights)
         res["typer"] = seg.info.get("typer")
         res["refiner"] = seg.info.get("refiner")
+        res["detector"] = {k: seg.info[k] for k in ("mirror", "proposals", "score_floor", "score_thresh")}
         out.mkdir(parents=True, exist_ok=True)
         iou_curve_png(ious, out / "iou_curve.png", f"instance segmentation IoU, {len(ious)} matched test instances")
     if seqs:
@@ -100,9 +104,15 @@ def print_report(r: dict) -> None:
         print(
             f"  IoU min / max {s['iou_min']:.3f} / {s['iou_max']:.3f}; mAP@.5 {s['map50']:.3f};"
             f" recall {s['recall']:.3f},"
-            f" precision {s['precision']:.3f}; mAP small/medium/large {s.get('map_small')} / {s.get('map_medium')} /"
-            f" {s.get('map_large')}"
+            f" precision {s['precision']:.3f}; mAP small / medium / large "
+            + " / ".join("-" if s.get(k) is None else f"{s[k]:.3f}" for k in ("map_small", "map_medium", "map_large"))
         )
+        d = r.get("detector")
+        if d:
+            print(
+                f"  detector: {'mirror pass, ' if d['mirror'] else ''}{d['proposals']} proposals,"
+                f" class score >= {d['score_thresh']:g} kept"
+            )
         print(f"  {'class':20s} {'GT':>5s} {'recall':>7s} {'IoU':>6s} {'type acc':>8s}")
         for c, v in s["per_class"].items():
             f = lambda x, w=6: f"{x:{w}.3f}" if x is not None else " " * (w - 1) + "-"  # noqa: E731
@@ -130,12 +140,17 @@ def main(argv=None) -> int:
         "--typer", default="default", help="type classifier weights (default: the shipped one; 'none': off)"
     )
     ap.add_argument("--refiner", default="default", help="mask refiner weights (default: the shipped one; 'none': off)")
+    ap.add_argument(
+        "--single-pass",
+        action="store_true",
+        help="no mirror pass: the detector once, detections of class score >= 0.5",
+    )
     ap.add_argument("--max-frames", type=int, default=400)
     ap.add_argument("--out", type=Path, default=Path("runs/bench"))
     a = ap.parse_args(argv)
     typer = None if a.typer == "none" else a.typer
     refiner = None if a.refiner == "none" else a.refiner
-    print_report(run(a.data, a.weights, a.seqs, a.out, a.max_frames, typer, refiner))
+    print_report(run(a.data, a.weights, a.seqs, a.out, a.max_frames, typer, refiner, not a.single_pass))
     return 0
 
 

@@ -110,7 +110,9 @@ def cmd_train_seg(a: argparse.Namespace) -> int:
     val = sequences_of(a.data, "val")
 
     def validate(model) -> dict:
-        r = score_segmenter(Segmenter(model=model, typer=None, refiner=None), val, max_frames=a.val_frames)
+        # the detector alone, one pass, as its earlier runs were scored
+        seg = Segmenter(model=model, typer=None, refiner=None, mirror=False, score_thresh=0.5)
+        r = score_segmenter(seg, val, max_frames=a.val_frames)
         return {k: r[k] for k in ("map", "map50", "class_accuracy", "miou", "recall", "precision", "frames_scored")}
 
     r = train(
