@@ -58,7 +58,7 @@ SCORE_FLOOR = 0.2
 # mirror test-time augmentation: the detector also runs on the mirrored frame; a detection found
 # in both (same class, mask IoU >= TTA_MATCH_IOU) gets the mean of the two scores, boxes and mask
 # probabilities, one found in only one of them SOLO_WEIGHT times its score. Averaged scores rank
-# better, so a lower class score can be kept (KEEP_SCORE). Test split, 400 frames, the shipped
+# better, so a lower class score can be kept (KEEP_SCORE). Test split, 400 frames, session 13's
 # stack, single pass at 0.5 -> mirrored at 0.5 / 0.4: segm mAP 0.654 -> 0.650 / 0.669, recall
 # 0.853 -> 0.832 / 0.870, precision 0.884 -> 0.927 / 0.892, type accuracy 0.944 -> 0.948 / 0.946
 # (a throwaway script on cached outputs). It doubles the detector's time (160 ms a pass).

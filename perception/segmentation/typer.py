@@ -130,19 +130,32 @@ def load_stage(weights: str | Path, fmt: str, what: str, train: str) -> dict:
     return blob
 
 
+def members_of(blob: dict) -> list[dict]:
+    """The networks of a typer weights file, [{"state_dict", "info"}]: one as `train` writes it, or
+    several as ``combine`` writes them (an ensemble)."""
+    if "members" in blob:
+        return list(blob["members"])
+    return [{"state_dict": blob["state_dict"], "info": blob.get("info", {})}]
+
+
 class Typer:
-    """Callable: (rgb, {tag: mask}) -> {tag: (class id, probability)}."""
+    """Callable: (rgb, {tag: mask}) -> {tag: (class id, probability)}. A weights file of several
+    networks (``combine``) averages their probabilities."""
 
     def __init__(self, weights: str | Path = DEFAULT_TYPER):
 
         blob = load_stage(weights, "bfm-typer-1", "type classifier", f"python -m {__name__} --data DIR --out DIR")
-        self.net = build_net()
-        self.net.load_state_dict(blob["state_dict"])
-        self.net.eval()
+        self.nets = []
+        for m in members_of(blob):
+            net = build_net()
+            net.load_state_dict(m["state_dict"])
+            self.nets.append(net.eval())
+        self.net = self.nets[0]
         self.info = blob.get("info", {})
 
     def probabilities(self, crops: np.ndarray) -> np.ndarray:
-        """(N, 8) class probabilities (column c-1 for class id c) of (N, CROP+2PAD, ., 4) crops."""
+        """(N, 8) class probabilities (column c-1 for class id c) of (N, CROP+2PAD, ., 4) crops:
+        each network's on the crop and its mirror image, averaged over the networks."""
         import torch
 
         if not len(crops):
@@ -150,8 +163,9 @@ class Typer:
         c = coarse_masks(crops[:, PAD : PAD + CROP, PAD : PAD + CROP])
         with torch.no_grad():
             x = to_tensor(c)
-            logits = self.net(x) + self.net(torch.flip(x, dims=[3]))  # and its mirror image
-        return torch.softmax(logits, dim=1).numpy()
+            xm = torch.flip(x, dims=[3])
+            p = sum(torch.softmax(net(x) + net(xm), dim=1) for net in self.nets) / len(self.nets)
+        return p.numpy()
 
     def __call__(self, rgb: np.ndarray, masks: dict[int, np.ndarray]) -> dict[int, tuple[int, float]]:
         tags, crops = [], []
@@ -235,19 +249,19 @@ def augment_crops(batch: np.ndarray, size: int, pad: int, rng: np.random.Generat
 
 
 def accuracy(typer_net, crops: np.ndarray, labels: np.ndarray, batch: int = 512) -> tuple[float, dict[str, float]]:
-    """Overall and per-class accuracy of a network (eval mode) on cached crops."""
+    """Overall and per-class accuracy of a network (eval mode; the crop alone) or of a ``Typer``
+    (as it is used: with the mirror image, its networks averaged) on cached crops."""
     import torch
 
-    typer_net.eval()
-    pred = []
-    with torch.no_grad():
-        for i in range(0, len(crops), batch):
-            pred.append(
-                typer_net(to_tensor(coarse_masks(crops[i : i + batch, PAD : PAD + CROP, PAD : PAD + CROP])))
-                .argmax(1)
-                .numpy()
-                + 1
-            )
+    pred = [np.zeros(0, np.int64)]
+    if isinstance(typer_net, Typer):
+        pred += [typer_net.probabilities(crops[i : i + batch]).argmax(1) + 1 for i in range(0, len(crops), batch)]
+    else:
+        typer_net.eval()
+        with torch.no_grad():
+            for i in range(0, len(crops), batch):
+                x = to_tensor(coarse_masks(crops[i : i + batch, PAD : PAD + CROP, PAD : PAD + CROP]))
+                pred.append(typer_net(x).argmax(1).numpy() + 1)
     pred = np.concatenate(pred)
     per = {fmt.CLASSES[c]: float((pred[labels == c] == c).mean()) for c in sorted(fmt.CLASSES) if (labels == c).any()}
     return float((pred == labels).mean()), per
@@ -267,7 +281,8 @@ def train(
     init: str | Path | None = None,
 ) -> dict:
     """det_dumps: detector dumps of perception/segmentation/refine.py (``dump-train.npz``) whose
-    crops of the detector's own masks join the ground truth's; init: weights to start from."""
+    crops of the detector's own masks join the ground truth's; init: weights to start from (of an
+    ensemble, its first network)."""
     import torch
 
     if threads:
@@ -283,7 +298,10 @@ def train(
     print(f"train crops {len(tr_y)} ({n_gt} of the ground truth), val crops {len(va_y)}", file=sys.stderr)
     net = build_net()
     if init is not None:
-        net.load_state_dict(Typer(init).net.state_dict())
+        start = Typer(init)
+        if len(start.nets) > 1:  # one network trains; --combine it with the others afterwards
+            print(f"{init}: an ensemble of {len(start.nets)} networks, starting from the first", file=sys.stderr)
+        net.load_state_dict(start.net.state_dict())
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(tr_y) / batch))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.15)
@@ -338,9 +356,27 @@ def train(
     return info
 
 
+def combine(weights: list[str | Path], out: str | Path) -> Path:
+    """One weights file of the networks of several (an ensemble whose probabilities ``Typer``
+    averages), written to ``out``/typer.pt."""
+    import torch
+
+    if len(weights) < 2:
+        raise ValueError("--combine needs at least two weights files")
+    members = []
+    for w in weights:
+        blob = load_stage(w, "bfm-typer-1", "type classifier", f"python -m {__name__} --data DIR --out DIR")
+        members += members_of(blob)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    info = {"combined": [str(w) for w in weights], "networks": len(members)}
+    torch.save({"format": "bfm-typer-1", "members": members, "info": info}, out / "typer.pt")
+    return out / "typer.pt"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog=f"python -m {__name__}", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", required=True, help="a `bfm dataset` folder (train / val / test)")
+    ap.add_argument("--data", help="a `bfm dataset` folder (train / val / test); not needed with --combine")
     ap.add_argument("--out", help="training output folder (typer.pt, train.json, cached crops)")
     ap.add_argument("--evaluate", metavar="WEIGHTS", help="score these weights on the val and test splits")
     ap.add_argument("--epochs", type=int, default=10)
@@ -349,14 +385,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--det-dump", nargs="*", default=[], help="detector dumps (refine.py --dump) to train on too")
     ap.add_argument("--init", help="weights to start from")
     ap.add_argument("--lr", type=float, default=2e-3, help="the one-cycle schedule's peak")
+    ap.add_argument("--seed", type=int, default=0, help="initial weights, order and augmentation")
+    ap.add_argument(
+        "--combine", nargs="+", metavar="WEIGHTS", help="instead: write these networks as one ensemble to --out"
+    )
     a = ap.parse_args(argv)
     try:
+        if a.combine:
+            if not a.out:
+                ap.error("--out is required with --combine")
+            print(f"wrote {combine(a.combine, a.out)}")
+            return 0
+        if not a.data:
+            ap.error("--data is required to train or to --evaluate")
         if a.evaluate:
             t = Typer(a.evaluate)
             sets = [(s, *split_crops(Path(a.data) / s, a.frame_step, 20, progress=False)) for s in ("val", "test")]
             sets += [(f"detector masks {p}", *dump_crops(p)) for p in a.det_dump]
             for name, x, y in sets:
-                acc, per = accuracy(t.net, x, y)
+                acc, per = accuracy(t, x, y)
                 print(
                     f"{name}: {len(y)} crops, accuracy {acc:.3f}; " + ", ".join(f"{k} {v:.2f}" for k, v in per.items())
                 )
@@ -372,6 +419,7 @@ def main(argv: list[str] | None = None) -> int:
             det_dumps=tuple(Path(p) for p in a.det_dump),
             init=a.init,
             lr=a.lr,
+            seed=a.seed,
         )
         print(f"val accuracy {info['val_accuracy']:.3f}; weights {a.out}/typer.pt")
         return 0

@@ -42,3 +42,28 @@ def test_a_missing_or_foreign_weights_file_is_refused_with_the_fix(tmp_path):
     torch.save({"state_dict": {}}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a bfm type classifier"):
         Typer(tmp_path / "other.pt")
+
+
+def test_an_ensemble_file_averages_its_networks_probabilities(tmp_path):
+    import torch
+
+    from perception.segmentation.typer import build_net, combine, main
+
+    paths = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        net = build_net().eval()
+        paths.append(tmp_path / f"t{seed}.pt")
+        torch.save({"format": "bfm-typer-1", "state_dict": net.state_dict(), "info": {"seed": seed}}, paths[-1])
+    rng = np.random.default_rng(0)
+    crops = rng.integers(0, 255, (5, CROP + 2 * PAD, CROP + 2 * PAD, 4), dtype=np.uint8)
+    one, two = (Typer(p).probabilities(crops) for p in paths)
+    both = Typer(combine(paths, tmp_path / "both"))
+    assert len(both.nets) == 2
+    np.testing.assert_allclose(both.probabilities(crops), (one + two) / 2, atol=1e-6)
+    np.testing.assert_allclose(both.probabilities(crops).sum(1), 1.0, atol=1e-6)
+    # an ensemble combines again, and the command line refuses a single file
+    assert len(Typer(combine([tmp_path / "both" / "typer.pt", paths[0]], tmp_path / "three")).nets) == 3
+    with pytest.raises(ValueError, match="at least two"):
+        combine(paths[:1], tmp_path / "x")
+    assert main(["--combine", str(paths[0]), "--out", str(tmp_path / "y")]) == 2
