@@ -44,10 +44,10 @@ def run(
     detector's single pass at class score 0.5 (the Segmenter before its mirror pass)."""
     res: dict = {"machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores", "timing_ms_per_frame": {}}
     if data is not None and weights is not None:
-        from perception.segmentation.infer import Segmenter
+        from perception.segmentation.infer import SINGLE_PASS, Segmenter
         from sim.dataset import sequences_of
 
-        kw = {} if mirror else {"mirror": False, "score_thresh": 0.5}
+        kw = {} if mirror else SINGLE_PASS
         seg = Segmenter(weights, typer=typer, refiner=refiner, **kw)
         times = []
 

@@ -93,7 +93,7 @@ def cmd_dataset(a: argparse.Namespace) -> int:
 
 def cmd_train_seg(a: argparse.Namespace) -> int:
     from eval.evaluate import score_segmenter
-    from perception.segmentation.infer import Segmenter
+    from perception.segmentation.infer import SINGLE_PASS, Segmenter
     from perception.segmentation.train import TrainConfig, train
     from sim.dataset import sequences_of
 
@@ -111,7 +111,7 @@ def cmd_train_seg(a: argparse.Namespace) -> int:
 
     def validate(model) -> dict:
         # the detector alone, one pass, as its earlier runs were scored
-        seg = Segmenter(model=model, typer=None, refiner=None, mirror=False, score_thresh=0.5)
+        seg = Segmenter(model=model, typer=None, refiner=None, **SINGLE_PASS)
         r = score_segmenter(seg, val, max_frames=a.val_frames)
         return {k: r[k] for k in ("map", "map50", "class_accuracy", "miou", "recall", "precision", "frames_scored")}
 

@@ -66,6 +66,9 @@ MIRROR_TTA = True
 TTA_MATCH_IOU = 0.5
 SOLO_WEIGHT = 0.5
 KEEP_SCORE = 0.4
+# the detector once, kept at 0.5, as before the mirror pass (train-seg's validation, priors_bench
+# --single-pass): Segmenter(..., **SINGLE_PASS)
+SINGLE_PASS = {"mirror": False, "score_thresh": 0.5}
 
 
 def default_device() -> str:
