@@ -138,6 +138,26 @@ def build_net():
     return UNet()
 
 
+def stages_of(blob: dict) -> list[dict]:
+    """The state dicts of a refiner weights file, first stage first: one as a plain `train` run
+    writes it, or several (``--stack-on``: each stage redraws the previous stage's mask)."""
+    return list(blob["stages"]) if "stages" in blob else [blob["state_dict"]]
+
+
+def run_stages(nets, x):
+    """The refined logit (N, 1, S, S) of the input tensor ``x`` (N, 4, S, S) after each network in
+    turn, each averaged with its prediction on the mirror image; a later stage reads the earlier
+    one's probability in place of the detector's. The last logit is returned."""
+    import torch
+
+    logit = None
+    for n, net in enumerate(nets):
+        if n:
+            x = torch.cat([x[:, :3], torch.sigmoid(logit)], 1)
+        logit = 0.5 * (net(x) + torch.flip(net(torch.flip(x, dims=[3])), dims=[3]))
+    return logit
+
+
 class Refiner:
     """Callable: (rgb, mask probabilities (N, H, W), boxes (N, 4)) -> refined probabilities (N, H, W)."""
 
@@ -146,19 +166,19 @@ class Refiner:
         blob = load_stage(
             weights, FORMAT, "mask refiner", f"python -m {__name__} --data DIR --out DIR --dump, then without --dump"
         )
-        self.net = build_net()
-        self.net.load_state_dict(blob["state_dict"])
-        self.net.eval()
+        self.nets = []
+        for state in stages_of(blob):
+            net = build_net()
+            net.load_state_dict(state)
+            self.nets.append(net.eval())
         self.info = blob.get("info", {})
 
     def refine_crops(self, crops: np.ndarray) -> np.ndarray:
-        """(N, S, S) refined probabilities of (N, S, S, 4) uint8 crops, averaged with the mirror's."""
+        """(N, S, S) refined probabilities of (N, S, S, 4) uint8 crops (``run_stages``)."""
         import torch
 
         with torch.no_grad():
-            x = to_tensor(crops)
-            logit = self.net(x)[:, 0] + torch.flip(self.net(torch.flip(x, dims=[3])), dims=[3])[:, 0]
-        return torch.sigmoid(0.5 * logit).numpy()
+            return torch.sigmoid(run_stages(self.nets, to_tensor(crops)))[:, 0].numpy()
 
     def __call__(self, rgb: np.ndarray, probs: np.ndarray, boxes: np.ndarray) -> np.ndarray:
         if not len(probs):
@@ -288,8 +308,9 @@ def fit_crops(crops: np.ndarray) -> np.ndarray:
     return out
 
 
-def crop_ious(net, crops: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """(the detector's, the refiner's) mask IoU against the exact mask, per central crop."""
+def crop_ious(net, crops: np.ndarray, batch: int = 256, base=()) -> tuple[np.ndarray, np.ndarray]:
+    """(the detector's, the refiner's) mask IoU against the exact mask, per central crop; ``base``:
+    earlier stages (frozen networks) whose output ``net`` redraws."""
     import torch
 
     net.eval()
@@ -299,7 +320,8 @@ def crop_ious(net, crops: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.
     after = []
     with torch.no_grad():
         for i in range(0, len(c), batch):
-            after.append((net(to_tensor(c[i : i + batch]))[:, 0] > 0).numpy())
+            x = _stage_input(base, to_tensor(c[i : i + batch]))
+            after.append((net(x)[:, 0] > 0).numpy())
     after = np.concatenate(after)
 
     def iou(a, b):
@@ -307,6 +329,17 @@ def crop_ious(net, crops: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.
         return inter / np.maximum((a | b).sum((1, 2)), 1)
 
     return iou(before, gt), iou(after, gt)
+
+
+def _stage_input(base, x):
+    """The input of the stage after the frozen ``base`` stages: their probability in place of the
+    detector's (``x`` itself without any)."""
+    import torch
+
+    if not base:
+        return x
+    with torch.no_grad():
+        return torch.cat([x[:, :3], torch.sigmoid(run_stages(base, x))], 1)
 
 
 def train(
@@ -319,8 +352,11 @@ def train(
     seed: int = 0,
     threads: int | None = None,
     init: str | Path | None = None,
+    stack_on: str | Path | None = None,
 ) -> dict:
-    """init: refiner weights to start from (a fine-tuning run)."""
+    """init: refiner weights to start from (a fine-tuning run; of several stages, the last).
+    stack_on: refiner weights whose stages stay frozen; the network trained redraws their output
+    and is saved as a further stage after them (started from their last stage unless ``init``)."""
     import torch
     import torch.nn.functional as F
 
@@ -331,23 +367,27 @@ def train(
     tr = np.concatenate([fit_crops(np.load(p)["crops"]) for p in dumps])
     va = fit_crops(np.load(val_dump)["crops"])
     print(f"train crops {len(tr)}, val crops {len(va)}", file=sys.stderr)
+    base = Refiner(stack_on).nets if stack_on is not None else []
+    for b in base:
+        b.requires_grad_(False)
     net = build_net()
-    if init is not None:
-        net.load_state_dict(Refiner(init).net.state_dict())
+    start = init if init is not None else stack_on
+    if start is not None:
+        net.load_state_dict(Refiner(start).nets[-1].state_dict())
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(tr) / batch))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.15)
     rng = np.random.default_rng(seed)
     history = []
     t0 = time.time()
-    b0, _ = crop_ious(net, va)
+    b0, _ = crop_ious(net, va, base=base)
     for ep in range(epochs):
         net.train()
         order = rng.permutation(len(tr))
         tot = 0.0
         for i in range(0, len(order), batch):
             c = augment_crops(tr[order[i : i + batch]], SIZE, PAD, rng)
-            x = to_tensor(c)
+            x = _stage_input(base, to_tensor(c))
             y = torch.from_numpy(c[..., 4] >= 128).float()
             logit = net(x)[:, 0]
             p = torch.sigmoid(logit)
@@ -358,7 +398,7 @@ def train(
             opt.step()
             sched.step()
             tot += loss.item() * len(c)
-        _, after = crop_ious(net, va)
+        _, after = crop_ious(net, va, base=base)
         history.append(
             {"epoch": ep + 1, "loss": tot / len(order), "val_iou": float(after.mean()), "seconds": time.time() - t0}
         )
@@ -371,6 +411,8 @@ def train(
         "dumps": [str(p) for p in dumps],
         "val_dump": str(val_dump),
         "init": str(init) if init is not None else None,
+        "stack_on": str(stack_on) if stack_on is not None else None,
+        "stages": len(base) + 1,
         "epochs": epochs,
         "batch": batch,
         "lr": lr,
@@ -383,7 +425,8 @@ def train(
         "history": history,
     }
     out.mkdir(parents=True, exist_ok=True)
-    torch.save({"format": FORMAT, "state_dict": net.state_dict(), "info": info}, out / "refiner.pt")
+    stages = [b.state_dict() for b in base] + [net.state_dict()]
+    torch.save({"format": FORMAT, "stages": stages, "info": info}, out / "refiner.pt")
     (out / "train.json").write_text(json.dumps(info, indent=1) + "\n")
     return info
 
@@ -399,6 +442,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=12)
     ap.add_argument("--threads", type=int)
     ap.add_argument("--init", help="refiner weights to start from")
+    ap.add_argument("--stack-on", help="refiner weights kept frozen: train a further stage that redraws their masks")
     ap.add_argument("--lr", type=float, default=3e-3, help="the one-cycle schedule's peak")
     ap.add_argument("--dumps", nargs="*", help="train on these dumps (default: OUT/dump-train.npz)")
     ap.add_argument("--val-dump", help="validate on this dump (default: OUT/dump-val.npz)")
@@ -423,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
         for p in [*dumps, val]:
             if not p.exists():
                 raise FileNotFoundError(f"{p}: no detector dump (run with --dump first)")
-        info = train(dumps, val, out, epochs=a.epochs, lr=a.lr, threads=a.threads, init=a.init)
+        info = train(dumps, val, out, epochs=a.epochs, lr=a.lr, threads=a.threads, init=a.init, stack_on=a.stack_on)
         print(f"val crop IoU {info['val_crop_iou']:.4f} (detector {info['val_crop_iou_detector']:.4f})")
         print(f"weights {out}/refiner.pt")
         return 0

@@ -94,3 +94,55 @@ def test_the_shipped_weights_are_recorded_relative_to_the_repository(tmp_path):
 
     assert _named(DEFAULT_REFINER) == "assets/models/refiner.pt"  # the same bytes on any checkout
     assert _named(tmp_path / "r.pt") == str(tmp_path / "r.pt") and _named(None) is None
+
+
+def _save(tmp_path, name, *stages):
+    import torch
+
+    torch.save({"format": FORMAT, "stages": [n.state_dict() for n in stages], "info": {}}, tmp_path / name)
+    return tmp_path / name
+
+
+def test_a_later_stage_redraws_the_earlier_ones_mask(tmp_path):
+    import torch
+
+    from perception.segmentation.refine import run_stages
+
+    torch.manual_seed(0)
+    first, idle = build_net().eval(), build_net().eval()
+    torch.nn.init.zeros_(idle.out.weight)
+    torch.nn.init.zeros_(idle.out.bias)  # adds nothing to its input's logit
+    rng = np.random.default_rng(0)
+    crops = rng.integers(0, 256, (3, SIZE, SIZE, 4), dtype=np.uint8)
+    one = Refiner(_save(tmp_path, "one.pt", first)).refine_crops(crops)
+    two = Refiner(_save(tmp_path, "two.pt", first, idle)).refine_crops(crops)
+    # the idle stage returns the first stage's probability (clamped to 0.02-0.98 as its input)
+    np.testing.assert_allclose(two, np.clip(one, 0.02, 0.98), atol=1e-5)
+    # the order matters: the first stage's own output is not the idle stage's
+    with torch.no_grad():
+        x = torch.from_numpy(crops).permute(0, 3, 1, 2).float() / 255
+        x[:, :3] -= 0.5
+        swapped = torch.sigmoid(run_stages([idle, first], x))[:, 0].numpy()
+    assert np.abs(swapped - two).max() > 1e-3
+
+
+def test_a_stage_trained_on_top_keeps_the_earlier_stages_frozen(tmp_path):
+    import torch
+
+    from perception.segmentation.refine import train
+
+    torch.manual_seed(0)
+    base = _save(tmp_path, "base.pt", build_net().eval())
+    rng = np.random.default_rng(1)
+    full = SIZE + 2 * PAD
+    crops = rng.integers(0, 256, (12, full, full, 5), dtype=np.uint8)
+    np.savez(tmp_path / "d.npz", crops=crops)
+    info = train([tmp_path / "d.npz"], tmp_path / "d.npz", tmp_path / "out", epochs=1, batch=8, stack_on=base)
+    assert info["stages"] == 2 and info["stack_on"] == str(base)
+    blob = torch.load(tmp_path / "out" / "refiner.pt", weights_only=False)
+    first = torch.load(base, weights_only=False)["stages"][0]
+    assert len(blob["stages"]) == 2
+    for k, v in first.items():
+        assert torch.equal(blob["stages"][0][k], v)  # frozen, batch statistics included
+    assert any(not torch.equal(blob["stages"][1][k], v) for k, v in first.items())  # trained from it
+    assert len(Refiner(tmp_path / "out" / "refiner.pt").nets) == 2
