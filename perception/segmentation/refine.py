@@ -17,8 +17,14 @@ It is trained on the detector's own masks: ``python -m perception.segmentation.r
 keeps each detection that overlaps a ground-truth instance (mask IoU >= ``MATCH_IOU``): its crop,
 its mask probability and that instance's exact mask. Training then reads those dumps.
 
+A weights file may hold several stages (``run_stages``): each later network reads the same crop
+with the earlier stage's probability in place of the detector's, and draws the mask again.
+``--stack-on WEIGHTS`` trains such a stage on the frozen stages of WEIGHTS (started from their
+last) and writes all of them into one file.
+
     python -m perception.segmentation.refine --data runs/data/train-v3 --out runs/train/refine-v1 --dump
     python -m perception.segmentation.refine --data runs/data/train-v3 --out runs/train/refine-v1 --epochs 12
+    python -m perception.segmentation.refine --data runs/data/train-v3 --out runs/train/refine-s2 --stack-on R.pt
 """
 
 from __future__ import annotations
@@ -154,7 +160,8 @@ def run_stages(nets, x):
     for n, net in enumerate(nets):
         if n:
             x = torch.cat([x[:, :3], torch.sigmoid(logit)], 1)
-        logit = 0.5 * (net(x) + torch.flip(net(torch.flip(x, dims=[3])), dims=[3]))
+        both = net(torch.cat([x, torch.flip(x, dims=[3])]))  # one batch: fewer, larger convolutions
+        logit = 0.5 * (both[: len(x)] + torch.flip(both[len(x) :], dims=[3]))
     return logit
 
 
