@@ -212,6 +212,7 @@ def cmd_slam(a: argparse.Namespace) -> int:
         **({"body_templates": ""} if a.no_body_fit else {}),
         **({"far_depth_m": a.far_depth} if a.far_depth is not None else {}),
         **({"max_target_range_m": a.max_target_range} if a.max_target_range is not None else {}),
+        **({"min_detection_score": a.min_score} if a.min_score is not None else {}),
     )
     r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite, feed=a.feed)
     ms = r["timing"]["per_stage_ms"]
@@ -416,6 +417,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="M",
         help="farther targets are tracked, not reported (default 150: stereo depth errs by metres there; 0: no limit)",
+    )
+    sl.add_argument(
+        "--min-score",
+        type=float,
+        metavar="S",
+        help="detections of the priors below this score make no target and their pixels no static points "
+        "(default: SlamConfig.min_detection_score; 0: every detection)",
     )
     sl.add_argument(
         "--no-subpixel", action="store_true", help="ablation: SGM's own disparities, not the learned sub-pixel table"

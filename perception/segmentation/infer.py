@@ -52,8 +52,11 @@ TYPE_RESCORE = True
 # proposals / floor: segmentation 357-463 -> 202 ms a frame, segm mAP 0.644 -> 0.646; 400 frames,
 # mAP 0.656 -> 0.654 (a throwaway script). The network's input size stays the preset's: 400x300
 # instead of 320x240 found more small vehicles but also more false ones (400 frames, mAP 0.665,
-# precision 0.84; 440x330 0.663).
-PROPOSALS = 300
+# precision 0.84; 440x330 0.663). Session 15, with the three-stage refiner, 300 -> 200 proposals
+# (`python -m eval.priors_bench`, runs/bench/seg-s15 and seg-s15b): mAP 0.704 -> 0.700, 525 -> 454
+# ms a frame (the second run also with `typer.inference_copy`; the RoI heads took 194 ms of the
+# detector's 419 for the two passes, the backbone 129, a throwaway profile)
+PROPOSALS = 200
 SCORE_FLOOR = 0.2
 # mirror test-time augmentation: the detector also runs on the mirrored frame; a detection found
 # in both (same class, mask IoU >= TTA_MATCH_IOU) gets the mean of the two scores, boxes and mask
@@ -62,10 +65,14 @@ SCORE_FLOOR = 0.2
 # stack, single pass at 0.5 -> mirrored at 0.5 / 0.4: segm mAP 0.654 -> 0.650 / 0.669, recall
 # 0.853 -> 0.832 / 0.870, precision 0.884 -> 0.927 / 0.892, type accuracy 0.944 -> 0.948 / 0.946
 # (a throwaway script on cached outputs). It doubles the detector's time (160 ms a pass).
+# Session 15, with the three-stage refiner (refiner.md), kept at 0.4 / 0.35 / 0.3: test split
+# mAP 0.700 / 0.705 / 0.708, type accuracy 0.955 / 0.953 / 0.953, precision 0.901 / 0.886 /
+# 0.867; val split 0.678 / 0.683 / 0.689, 0.956 / 0.952 / 0.949, 0.908 / 0.887 / 0.864 (the
+# same script): 0.35 gains most of the mAP for half the precision
 MIRROR_TTA = True
 TTA_MATCH_IOU = 0.5
 SOLO_WEIGHT = 0.5
-KEEP_SCORE = 0.4
+KEEP_SCORE = 0.35
 # the detector once, kept at 0.5, as before the mirror pass (train-seg's validation, priors_bench
 # --single-pass): Segmenter(..., **SINGLE_PASS)
 SINGLE_PASS = {"mirror": False, "score_thresh": 0.5}
@@ -268,6 +275,12 @@ class Segmenter:
         class score below which it gives no detection (at most ``score_thresh``)."""
         if model is None:
             model, self.info = load_weights(weights, device)
+            import torch
+
+            # channels-last weights run the backbone's convolutions faster on the CPU: the two
+            # passes of 12 test frames, median 365 -> 330 ms, scores equal to 1e-5 (a throwaway
+            # timing). Not done to a model passed in (the trainer's own)
+            model.backbone.to(memory_format=torch.channels_last)
         else:
             self.info = {}
         from perception.segmentation.typer import DEFAULT_TYPER, Typer

@@ -38,7 +38,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perception.segmentation.typer import augment_crops, load_stage
+from perception.segmentation.typer import augment_crops, channels_last, inference_copy, load_stage
 from sim import format as fmt
 
 SIZE = 48  # network input and output, px a side
@@ -160,7 +160,7 @@ def run_stages(nets, x):
     for n, net in enumerate(nets):
         if n:
             x = torch.cat([x[:, :3], torch.sigmoid(logit)], 1)
-        both = net(torch.cat([x, torch.flip(x, dims=[3])]))  # one batch: fewer, larger convolutions
+        both = net(channels_last(torch.cat([x, torch.flip(x, dims=[3])])))  # one batch: fewer, larger convolutions
         logit = 0.5 * (both[: len(x)] + torch.flip(both[len(x) :], dims=[3]))
     return logit
 
@@ -173,11 +173,12 @@ class Refiner:
         blob = load_stage(
             weights, FORMAT, "mask refiner", f"python -m {__name__} --data DIR --out DIR --dump, then without --dump"
         )
+        self.states = stages_of(blob)  # as saved; ``nets`` are their inference copies
         self.nets = []
-        for state in stages_of(blob):
+        for state in self.states:
             net = build_net()
             net.load_state_dict(state)
-            self.nets.append(net.eval())
+            self.nets.append(inference_copy(net))
         self.info = blob.get("info", {})
 
     def refine_crops(self, crops: np.ndarray) -> np.ndarray:
@@ -374,13 +375,12 @@ def train(
     tr = np.concatenate([fit_crops(np.load(p)["crops"]) for p in dumps])
     va = fit_crops(np.load(val_dump)["crops"])
     print(f"train crops {len(tr)}, val crops {len(va)}", file=sys.stderr)
-    base = Refiner(stack_on).nets if stack_on is not None else []
-    for b in base:
-        b.requires_grad_(False)
+    frozen = Refiner(stack_on) if stack_on is not None else None
+    base = frozen.nets if frozen is not None else []
     net = build_net()
     start = init if init is not None else stack_on
     if start is not None:
-        net.load_state_dict(Refiner(start).nets[-1].state_dict())
+        net.load_state_dict(Refiner(start).states[-1])
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(tr) / batch))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.15)
@@ -432,7 +432,7 @@ def train(
         "history": history,
     }
     out.mkdir(parents=True, exist_ok=True)
-    stages = [b.state_dict() for b in base] + [net.state_dict()]
+    stages = (frozen.states if frozen is not None else []) + [net.state_dict()]
     torch.save({"format": FORMAT, "stages": stages, "info": info}, out / "refiner.pt")
     (out / "train.json").write_text(json.dumps(info, indent=1) + "\n")
     return info

@@ -130,6 +130,39 @@ def load_stage(weights: str | Path, fmt: str, what: str, train: str) -> dict:
     return blob
 
 
+def inference_copy(net):
+    """A copy of an eval-mode network for inference only: each BatchNorm folded into the
+    convolution before it and the weights in channels-last layout, which CPU convolutions run
+    faster. The refiner's three stages on 10 crops, 2 threads: 100 -> 66 ms (a throwaway timing,
+    median of 20 calls); the outputs agree to ~1e-5. Training keeps the original networks."""
+    import copy
+
+    import torch
+    import torch.nn as nn
+
+    net = copy.deepcopy(net).eval()
+    with torch.no_grad():
+        for m in net.modules():
+            if not isinstance(m, nn.Sequential):
+                continue
+            for i in range(len(m) - 1):
+                conv, bn = m[i], m[i + 1]
+                if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                    bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+                    conv.weight = nn.Parameter(conv.weight * scale[:, None, None, None])
+                    conv.bias = nn.Parameter((bias - bn.running_mean) * scale + bn.bias)
+                    m[i + 1] = nn.Identity()
+    return net.to(memory_format=torch.channels_last).requires_grad_(False)
+
+
+def channels_last(x):
+    """x (N, C, H, W) in the layout of ``inference_copy``'s networks."""
+    import torch
+
+    return x.contiguous(memory_format=torch.channels_last)
+
+
 def members_of(blob: dict) -> list[dict]:
     """The networks of a typer weights file, [{"state_dict", "info"}]: one as `train` writes it, or
     several as ``combine`` writes them (an ensemble)."""
@@ -145,12 +178,12 @@ class Typer:
     def __init__(self, weights: str | Path = DEFAULT_TYPER):
 
         blob = load_stage(weights, "bfm-typer-1", "type classifier", f"python -m {__name__} --data DIR --out DIR")
+        self.members = members_of(blob)
         self.nets = []
-        for m in members_of(blob):
+        for m in self.members:
             net = build_net()
             net.load_state_dict(m["state_dict"])
-            self.nets.append(net.eval())
-        self.net = self.nets[0]
+            self.nets.append(inference_copy(net))
         self.info = blob.get("info", {})
 
     def probabilities(self, crops: np.ndarray) -> np.ndarray:
@@ -163,8 +196,13 @@ class Typer:
         c = coarse_masks(crops[:, PAD : PAD + CROP, PAD : PAD + CROP])
         with torch.no_grad():
             x = to_tensor(c)
-            xm = torch.flip(x, dims=[3])
-            p = sum(torch.softmax(net(x) + net(xm), dim=1) for net in self.nets) / len(self.nets)
+            both = channels_last(torch.cat([x, torch.flip(x, dims=[3])]))  # one batch of the two
+            n = len(x)
+            p = 0
+            for net in self.nets:
+                z = net(both)
+                p = p + torch.softmax(z[:n] + z[n:], dim=1)
+            p = p / len(self.nets)
         return p.numpy()
 
     def __call__(self, rgb: np.ndarray, masks: dict[int, np.ndarray]) -> dict[int, tuple[int, float]]:
@@ -301,7 +339,7 @@ def train(
         start = Typer(init)
         if len(start.nets) > 1:  # one network trains; --combine it with the others afterwards
             print(f"{init}: an ensemble of {len(start.nets)} networks, starting from the first", file=sys.stderr)
-        net.load_state_dict(start.net.state_dict())
+        net.load_state_dict(start.members[0]["state_dict"])
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(tr_y) / batch))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.15)

@@ -168,6 +168,10 @@ class SlamConfig:
     # 1.51 / 1.41 / 1.16 / 0.78 m, 0.91 / 0.92 / 0.89 / 0.85; convoy 0.40 / 0.37 / 0.34 / 0.30 m,
     # 0.95 / 0.95 / 0.95 / 0.92; default 0.32 m throughout. Larger floors buy RMSE with coverage
     min_target_px: int = 30
+    # a detection of a lower score (the priors' own, as written) makes no target: its pixels stay in
+    # the instance image and are left out of the camera's points too (neither background nor a
+    # target). 0 takes every detection the priors hold
+    min_detection_score: float = 0.0
     # a target farther from the camera than this (its filtered position) is tracked but not
     # reported (targets.csv, the online estimate): at 150 m its disparity is 1 px and its depth
     # errs by 10-20 m. Target RMSE (m) / MOTA, GT priors, 60 frames of air-threat, seeds 10, 11, 12
@@ -312,6 +316,10 @@ class SlamConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.imu_velocity_gain <= 1:
             raise ValueError(f"imu_velocity_gain must be in (0, 1], got {self.imu_velocity_gain}")
+        if not 0 <= self.min_detection_score <= 1:
+            raise ValueError(
+                f"min_detection_score must be in [0, 1] (0 = every detection), got {self.min_detection_score}"
+            )
         if self.max_target_range_m < 0:
             raise ValueError(f"max_target_range_m must be >= 0 (0 = no limit), got {self.max_target_range_m}")
         if self.mode == "static":
@@ -555,6 +563,7 @@ class DynamicSLAM:
         while frame k is tracked; stereo, orb: that thread's own (default: this object's);
         targets=False leaves the targets' stereo to ``step``."""
         cfg = self.cfg
+        pri = self._confident(pri)
         stereo, orb = stereo or self.stereo, orb or self.orb
         timing = defaultdict(float)
         if pri is not None and pri.depth_m is not None:
@@ -575,6 +584,15 @@ class DynamicSLAM:
         if targets:
             self._target_stereo(f, left, right, pri)
         return f
+
+    def _confident(self, pri: FramePriors | None) -> FramePriors | None:
+        """pri with only its detections of score >= min_detection_score (the same object when all
+        are, so a second call costs nothing)."""
+        t = self.cfg.min_detection_score
+        if pri is None or t <= 0 or all(float(d.get("score", 1.0)) >= t for d in pri.detections):
+            return pri
+        kept = [d for d in pri.detections if float(d.get("score", 1.0)) >= t]
+        return FramePriors(pri.frame, pri.t_ns, pri.instance, kept, pri.flow, pri.depth_m)
 
     def _target_stereo(self, f: Prepared, left: np.ndarray, right: np.ndarray, pri: FramePriors | None) -> None:
         """f's instance masks and the depth with the targets' disparity planes."""
@@ -606,6 +624,7 @@ class DynamicSLAM:
         one, SGM here. prepared: ``prepare``'s result for this frame (``run``'s read-ahead thread
         computes it), which supersedes depth."""
         cfg = self.cfg
+        pri = self._confident(pri)
         k = len(self.X)
         if self.t_ns and t_ns <= self.t_ns[-1]:
             raise ValueError(f"frame {k}: t_ns {t_ns} is not after the previous frame's {self.t_ns[-1]}")

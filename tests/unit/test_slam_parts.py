@@ -462,6 +462,31 @@ def test_far_depth_below_max_depth_is_refused():
         SlamConfig(far_depth_m=30.0).resolved()
 
 
+def test_detections_below_the_minimum_score_make_no_target():
+    """The priors' low-score detections leave the tracker's input; their pixels stay tagged in the
+    instance image (so their keypoints are neither background nor a target)."""
+    from types import SimpleNamespace
+
+    from perception.priors import FramePriors
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    inst = np.zeros((4, 6), np.uint16)
+    inst[1, 1], inst[2, 4] = 1, 2
+    dets = [{"id": 1, "class_id": 2, "score": 0.9, "box_xyxy": [1, 1, 2, 2]}, {"id": 2, "class_id": 3, "score": 0.35}]
+    pri = FramePriors(3, 300, inst, dets)
+
+    def confident(t):
+        return DynamicSLAM._confident(SimpleNamespace(cfg=SlamConfig(min_detection_score=t)), pri)
+
+    assert confident(0.0) is pri and confident(0.3) is pri  # nothing to drop: the same object
+    kept = confident(0.4)
+    assert [d["id"] for d in kept.detections] == [1] and kept.instance is inst
+    assert (kept.frame, kept.t_ns) == (3, 300) and pri.detections == dets  # the caller's priors untouched
+    assert confident(0.95).detections == []
+    with pytest.raises(ValueError, match="min_detection_score"):
+        SlamConfig(min_detection_score=1.5).resolved()
+
+
 def test_gyro_predicts_the_rotation_before_the_imu_is_initialised():
     """Before gravity and velocity are known, the prior on the frame-to-frame motion is the gyro's
     rotation (through the camera mount), with no say on the translation."""
