@@ -170,8 +170,13 @@ class SlamConfig:
     min_target_px: int = 30
     # a detection of a lower score (the priors' own, as written) makes no target: its pixels stay in
     # the instance image and are left out of the camera's points too (neither background nor a
-    # target). 0 takes every detection the priors hold
-    min_detection_score: float = 0.0
+    # target). 0 takes every detection the priors hold. Session 15's learned priors (kept down to a
+    # class score of 0.35), the four scenarios' own seeds (`python -m eval.sweep --priors
+    # learned-s15 --set min_detection_score=S`), 0 / 0.3 / 0.4: target RMSE default 0.454 / 0.437 /
+    # 0.417 m, urban 3.67 / 0.73 / 0.89, convoy 0.399 / 0.400 / 0.401, air-threat 2.22 / 2.22 /
+    # 2.26; IDF1 0.86 / 0.91 / 0.92, 0.67 / 0.76 / 0.78, 0.91 / 0.90 / 0.90, 0.69 / 0.68 / 0.68;
+    # ATE within 3 mm. Ground-truth priors score 1
+    min_detection_score: float = 0.3
     # a target farther from the camera than this (its filtered position) is tracked but not
     # reported (targets.csv, the online estimate): at 150 m its disparity is 1 px and its depth
     # errs by 10-20 m. Target RMSE (m) / MOTA, GT priors, 60 frames of air-threat, seeds 10, 11, 12
