@@ -277,9 +277,10 @@ class Segmenter:
             model, self.info = load_weights(weights, device)
             import torch
 
-            # channels-last weights run the backbone's convolutions faster on the CPU: the two
-            # passes of 12 test frames, median 365 -> 330 ms, scores equal to 1e-5 (a throwaway
-            # timing). Not done to a model passed in (the trainer's own)
+            # channels-last weights for the backbone's convolutions: the detector's two passes on
+            # 12 test frames, median 365 -> 330 ms, scores equal to 1e-5; in alternating runs of
+            # the whole segmenter the machine's noise (+-40 ms) hid it (throwaway timings). Not
+            # done to a model passed in (the trainer's own)
             model.backbone.to(memory_format=torch.channels_last)
         else:
             self.info = {}
