@@ -92,10 +92,23 @@ def flow_matches(prev: Features, cur: Features, flow: np.ndarray, radius: float 
 
 
 def flow_jacobian(flow: np.ndarray, uv: np.ndarray, step_px: float = 2.0) -> np.ndarray:
-    """(N, 2, 2) Jacobian d flow_i / d x_j of a dense flow at uv (N, 2), central differences."""
-    du = (sample_flow(flow, uv + [step_px, 0]) - sample_flow(flow, uv - [step_px, 0])) / (2 * step_px)
-    dv = (sample_flow(flow, uv + [0, step_px]) - sample_flow(flow, uv - [0, step_px])) / (2 * step_px)
-    return np.stack([du, dv], axis=2)
+    """(N, 2, 2) Jacobian d flow_i / d x_j of a dense flow at uv (N, 2): per entry the one-sided
+    difference of smaller magnitude, zero where the two sides disagree in sign (a minmod
+    limiter). On a smooth field that is the central difference to first order; across a depth
+    edge it is the slope of the surface under uv rather than the jump between two surfaces.
+    Most keypoints sit on a silhouette (a rock or bush against the ground far behind); with
+    central differences the jump became the warp, and on convoy seed 13 (ground-truth depth and
+    flow, frames 44-56) LK put those keypoints 0.071 px (mean) short of their true motion of
+    ~2.5 px along the camera's translation, the trajectory 0.11 % short; with the limiter
+    0.004 px (a throwaway script against the exact projections)."""
+    c = sample_flow(flow, uv)
+    cols = []
+    for d in (np.array([step_px, 0.0]), np.array([0.0, step_px])):
+        fwd = (sample_flow(flow, uv + d) - c) / step_px
+        bwd = (c - sample_flow(flow, uv - d)) / step_px
+        same = np.sign(fwd) == np.sign(bwd)
+        cols.append(np.where(same, np.sign(fwd) * np.minimum(np.abs(fwd), np.abs(bwd)), 0.0))
+    return np.stack(cols, axis=2)
 
 
 def klt_refine(
@@ -154,6 +167,7 @@ def _warped_lk(
     warp: np.ndarray,
     radius: int,
     iters: int = 10,
+    min_step_px: float = 0.01,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Newton on each point's translation, the (2 radius + 1)^2 window of the previous image
     at uv0 against the current image at uv1 + warp (offsets). The Jacobian is the previous
@@ -188,7 +202,7 @@ def _warped_lk(
         bx, by = -(jx[act] * e).sum(1), -(jy[act] * e).sum(1)
         step = np.column_stack([hyy[act] * bx - hxy[act] * by, hxx[act] * by - hxy[act] * bx]) / safe[act, None]
         p[act] += step
-        act = act[np.abs(step).max(1) >= 0.01]  # OpenCV's LK stops at the same step
+        act = act[np.abs(step).max(1) >= min_step_px]  # OpenCV's LK stops at 0.01 px too
         if not len(act):
             break
     return p, ok

@@ -352,6 +352,25 @@ def test_warped_klt_follows_a_growing_patch_without_overshoot():
     assert np.median(e_w) < 0.05 and np.median(e_w) < 0.5 * np.median(e_p)
 
 
+def test_flow_jacobian_at_a_silhouette_is_the_slope_of_the_surface_under_the_point():
+    """A near surface (x < 160: the image grows by 8 % about (100, 120)) in front of a far one
+    that slides 10 px. Within step_px of the edge a central difference spans the jump between
+    them; the limited one is the near surface's own slope, and zero where the sides disagree."""
+    s = 1.08
+    yy, xx = np.mgrid[0:240, 0:320].astype(np.float32)
+    flow = np.zeros((240, 320, 2), np.float32)
+    near = xx < 160
+    flow[..., 0] = np.where(near, (s - 1) * (xx - 100), 10.0)
+    flow[..., 1] = np.where(near, (s - 1) * (yy - 120), 0.0)
+    uv = np.column_stack([np.full(9, 158.3), np.linspace(40, 200, 9)])
+    J = fe.flow_jacobian(flow, uv)
+    np.testing.assert_allclose(J, np.broadcast_to((s - 1) * np.eye(2), J.shape), atol=1e-6)
+    central = (fe.sample_flow(flow, uv + [2, 0]) - fe.sample_flow(flow, uv - [2, 0]))[:, 0] / 4
+    assert np.all(central > 0.5)  # what the jump would have made of the warp
+    far = fe.flow_jacobian(flow, np.column_stack([np.full(9, 161.7), np.linspace(40, 200, 9)]))
+    np.testing.assert_allclose(far, 0.0, atol=1e-6)  # the far surface slides without stretching
+
+
 def test_pnp_inlier_sigmas_drop_the_small_biased_errors():
     """5 % of the points err by 0.2-0.4 px all the same way (silhouette keypoints): inside the
     RANSAC threshold they bias the pose; the robust-sigma inliers leave them out."""
