@@ -91,23 +91,32 @@ def flow_matches(prev: Features, cur: Features, flow: np.ndarray, radius: float 
     return idx, uv, cur_idx
 
 
-def flow_jacobian(flow: np.ndarray, uv: np.ndarray, step_px: float = 2.0) -> np.ndarray:
-    """(N, 2, 2) Jacobian d flow_i / d x_j of a dense flow at uv (N, 2): per entry the one-sided
-    difference of smaller magnitude, zero where the two sides disagree in sign (a minmod
-    limiter). On a smooth field that is the central difference to first order; across a depth
-    edge it is the slope of the surface under uv rather than the jump between two surfaces.
-    Most keypoints sit on a silhouette (a rock or bush against the ground far behind); with
-    central differences the jump became the warp, and on convoy seed 13 (ground-truth depth and
-    flow, frames 44-56) LK put those keypoints 0.071 px (mean) short of their true motion of
-    ~2.5 px along the camera's translation, the trajectory 0.11 % short; with the limiter
-    0.004 px (a throwaway script against the exact projections)."""
+def flow_jacobian(flow: np.ndarray, uv: np.ndarray, step_px: float = 2.0, jump_px: float = 0.05) -> np.ndarray:
+    """(N, 2, 2) Jacobian d flow_i / d x_j of a dense flow at uv (N, 2): central differences,
+    except where the flow jumps (its two one-sided differences over step_px disagree by more
+    than jump_px of flow): there the one of smaller magnitude, or zero where they disagree in
+    sign (a minmod limiter), that is the slope of the surface under uv rather than the jump
+    between two surfaces.
+
+    Most keypoints sit on a silhouette (a rock or bush against the ground far behind). With
+    central differences everywhere the jump became the warp: on convoy seed 13 (ground-truth
+    depth and flow, frames 44-56) LK put those keypoints 0.071 px (mean) short of their true
+    motion of ~2.5 px along the camera's translation and the trajectory came out 0.11 % short;
+    limited, 0.004 px (a throwaway script against the exact projections). The limiter
+    everywhere instead biases the warp of a smooth but curved flow (it takes the flatter side):
+    on air-threat's fast, far views the rotation then drifted more on 5 of 6 sequences. GT
+    priors, the 24 sequences of `eval.sweep` (runs/evalset, runs/holdout), central / limited
+    everywhere / limited at jumps of 0.05 px / 0.1 px: median ATE 7.0 / 4.3 / 4.2 / 4.7 mm,
+    mean 19.4 / 23.1 / 18.4 / 18.5 mm, median rotation drift over the 60 frames 0.18 / 0.12 /
+    0.11 / 0.11 deg (air-threat's 0.47 / 0.59 / 0.38 / 0.38 deg)."""
     c = sample_flow(flow, uv)
     cols = []
     for d in (np.array([step_px, 0.0]), np.array([0.0, step_px])):
         fwd = (sample_flow(flow, uv + d) - c) / step_px
         bwd = (c - sample_flow(flow, uv - d)) / step_px
-        same = np.sign(fwd) == np.sign(bwd)
-        cols.append(np.where(same, np.sign(fwd) * np.minimum(np.abs(fwd), np.abs(bwd)), 0.0))
+        limited = np.where(np.sign(fwd) == np.sign(bwd), np.sign(fwd) * np.minimum(np.abs(fwd), np.abs(bwd)), 0.0)
+        jump = np.abs(fwd - bwd) * step_px > jump_px
+        cols.append(np.where(jump, limited, 0.5 * (fwd + bwd)))
     return np.stack(cols, axis=2)
 
 

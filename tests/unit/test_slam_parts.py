@@ -371,6 +371,19 @@ def test_flow_jacobian_at_a_silhouette_is_the_slope_of_the_surface_under_the_poi
     np.testing.assert_allclose(far, 0.0, atol=1e-6)  # the far surface slides without stretching
 
 
+def test_flow_jacobian_of_a_smooth_curved_flow_is_its_derivative():
+    """The ground nearing the camera: the flow grows with the square of the distance from the
+    horizon. No jump, so central differences (exact on a quadratic), not the flatter side."""
+    yy, xx = np.mgrid[0:240, 0:320].astype(np.float64)
+    k = 4e-4
+    flow = np.stack([k * (xx - 160) * (yy - 60), k * (yy - 60) ** 2], axis=-1).astype(np.float32)
+    uv = np.column_stack([np.arange(60, 260, 20), np.arange(100, 200, 10)]).astype(np.float64)
+    J = fe.flow_jacobian(flow, uv)
+    u, v = uv[:, 0], uv[:, 1]
+    truth = np.stack([np.stack([k * (v - 60), k * (u - 160)], 1), np.stack([0 * u, 2 * k * (v - 60)], 1)], 1)
+    np.testing.assert_allclose(J, truth, atol=1e-5)
+
+
 def test_pnp_inlier_sigmas_drop_the_small_biased_errors():
     """5 % of the points err by 0.2-0.4 px all the same way (silhouette keypoints): inside the
     RANSAC threshold they bias the pose; the robust-sigma inliers leave them out."""
