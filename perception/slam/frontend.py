@@ -176,7 +176,6 @@ def _warped_lk(
     warp: np.ndarray,
     radius: int,
     iters: int = 10,
-    min_step_px: float = 0.01,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Newton on each point's translation, the (2 radius + 1)^2 window of the previous image
     at uv0 against the current image at uv1 + warp (offsets). The Jacobian is the previous
@@ -211,7 +210,7 @@ def _warped_lk(
         bx, by = -(jx[act] * e).sum(1), -(jy[act] * e).sum(1)
         step = np.column_stack([hyy[act] * bx - hxy[act] * by, hxx[act] * by - hxy[act] * bx]) / safe[act, None]
         p[act] += step
-        act = act[np.abs(step).max(1) >= min_step_px]  # OpenCV's LK stops at 0.01 px too
+        act = act[np.abs(step).max(1) >= 0.01]  # OpenCV's LK stops at the same step
         if not len(act):
             break
     return p, ok
