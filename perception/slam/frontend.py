@@ -128,12 +128,12 @@ def klt_refine(
     win_px: int = 9,
     max_px: float = 1.5,
     warp: np.ndarray | None = None,
-) -> np.ndarray:
-    """uv1 (N, 2), the positions in the current image of the points uv0 of the previous one,
-    moved to where Lucas-Kanade on a win_px window (one level, started at uv1) puts them. A dense
-    flow is smooth by design and shrinks the motion of a textured point; DIS flow left the
-    trajectory of the CI gate's `default` (30 frames) 0.37 % short. A point whose LK fails or
-    moves more than max_px keeps uv1.
+) -> tuple[np.ndarray, np.ndarray]:
+    """(uv, ok): uv1 (N, 2), the positions in the current image of the points uv0 of the
+    previous one, moved to where Lucas-Kanade on a win_px window (one level, started at uv1) puts
+    them; ok (N,) bool, where it did. A dense flow is smooth by design and shrinks the motion of a
+    textured point; DIS flow left the trajectory of the CI gate's `default` (30 frames) 0.37 %
+    short. A point whose LK fails or moves more than max_px keeps uv1 (ok False).
 
     ``warp`` (N, 2, 2): the local affine map of each point's neighbourhood from the previous
     image into the current one (I + the flow's Jacobian, ``flow_jacobian``); the window is
@@ -143,7 +143,7 @@ def klt_refine(
     out up to 0.5 % long; through the warp 0.011 px, and the median error 0.156 -> 0.131 px (a
     throwaway script against the ground-truth flow)."""
     if len(uv0) == 0:
-        return uv1
+        return uv1, np.zeros(0, bool)
     if warp is not None:
         out, ok = _warped_lk(prev_gray, cur_gray, uv0, uv1, warp, win_px // 2)
     else:
@@ -165,7 +165,7 @@ def klt_refine(
     ok = ok & np.all(np.isfinite(out), 1) & (np.linalg.norm(out - uv1, axis=1) < max_px)
     res = uv1.astype(np.float64).copy()
     res[ok] = out[ok]
-    return res
+    return res, ok
 
 
 def _warped_lk(

@@ -714,7 +714,10 @@ class DynamicSLAM:
             idx, uv, cur_idx = fe.flow_matches(sub, feats, prev["flow"])
             if cfg.klt_refine and p.gray is not None and feats.gray is not None:
                 warp = np.eye(2) + fe.flow_jacobian(prev["flow"], sub.uv[idx]) if cfg.klt_warp else None
-                uv = fe.klt_refine(p.gray, feats.gray, sub.uv[idx], uv, warp=warp)
+                uv, tracked = fe.klt_refine(p.gray, feats.gray, sub.uv[idx], uv, warp=warp)
+                # a point LK could not follow keeps the flow's (or the snapped keypoint's) place,
+                # a few tenths of a pixel off: it stays out of the pose
+                idx, uv, cur_idx = idx[tracked], uv[tracked], cur_idx[tracked]
         else:
             idx, uv, cur_idx = fe.descriptor_matches(sub, feats)
         P = fe.backproject(self.K, sub.uv[idx], sub.depth[idx]) if len(idx) else np.zeros((0, 3))

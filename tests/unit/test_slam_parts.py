@@ -318,11 +318,13 @@ def test_klt_refine_takes_a_shrunk_flow_to_the_true_motion():
     cur = cv2.warpAffine(tex, M, (340, 260), flags=cv2.INTER_CUBIC)[10:250, 10:330].astype(np.uint8)
     uv0 = rng.uniform(30, [290, 210], (200, 2))
     guess = uv0 + 0.7 * shift  # the flow's guess, 30 % short
-    out = fe.klt_refine(prev, cur, uv0, guess)
+    out, ok = fe.klt_refine(prev, cur, uv0, guess)
     err = np.linalg.norm(out - (uv0 + shift), axis=1)
     assert np.median(err) < 0.05 and np.median(np.linalg.norm(guess - (uv0 + shift), axis=1)) > 0.4
     flat = np.full_like(prev, 90)
-    np.testing.assert_array_equal(fe.klt_refine(flat, flat, uv0, guess), guess)  # nothing to follow
+    kept, ok_flat = fe.klt_refine(flat, flat, uv0, guess)
+    np.testing.assert_array_equal(kept, guess)  # nothing to follow
+    assert ok.mean() > 0.9 and not ok_flat.any()
 
 
 def test_warped_klt_follows_a_growing_patch_without_overshoot():
@@ -345,8 +347,8 @@ def test_warped_klt_follows_a_growing_patch_without_overshoot():
     guess = truth + rng.normal(0, 0.3, truth.shape)
     J = fe.flow_jacobian(flow, uv0)
     np.testing.assert_allclose(J, np.broadcast_to((s - 1) * np.eye(2), J.shape), atol=1e-5)
-    warped = fe.klt_refine(prev, cur, uv0, guess, warp=np.eye(2) + J)
-    plain = fe.klt_refine(prev, cur, uv0, guess)
+    warped, _ = fe.klt_refine(prev, cur, uv0, guess, warp=np.eye(2) + J)
+    plain, _ = fe.klt_refine(prev, cur, uv0, guess)
     e_w, e_p = (np.linalg.norm(x - truth, axis=1) for x in (warped, plain))
     assert len(uv0) > 50
     assert np.median(e_w) < 0.05 and np.median(e_w) < 0.5 * np.median(e_p)
