@@ -716,7 +716,8 @@ class DynamicSLAM:
                 warp = np.eye(2) + fe.flow_jacobian(prev["flow"], sub.uv[idx]) if cfg.klt_warp else None
                 uv, tracked = fe.klt_refine(p.gray, feats.gray, sub.uv[idx], uv, warp=warp)
                 # a point LK could not follow keeps the flow's (or the snapped keypoint's) place,
-                # a few tenths of a pixel off: it stays out of the pose
+                # unrefined: it stays out of the pose (24 GT-priors sequences: mean ATE 18.4 ->
+                # 13.5 mm; README, session 16)
                 idx, uv, cur_idx = idx[tracked], uv[tracked], cur_idx[tracked]
         else:
             idx, uv, cur_idx = fe.descriptor_matches(sub, feats)
