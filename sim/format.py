@@ -62,6 +62,8 @@ CLASSES: dict[int, str] = {
     8: "truck",
 }
 CLASS_IDS: dict[str, int] = {v: k for k, v in CLASSES.items()}
+#: the classes that fly (their tracks manoeuvre harder than ground vehicles)
+AIRCRAFT_CLASSES: frozenset[int] = frozenset({CLASS_IDS["helicopter"], CLASS_IDS["uav"]})
 
 OBJECTS_COLUMNS = [
     "frame",

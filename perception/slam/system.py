@@ -95,6 +95,12 @@ BODY_DISPARITY_FLOOR_PX = 0.025
 BODY_FLOOR_M = 0.2
 
 
+def cut_by_border(mask: np.ndarray) -> bool:
+    """Whether a mask touches the image border (the target may go on outside the image)."""
+    box = bbox(mask)
+    return box is not None and (box[0] == 0 or box[2] == 0 or box[1] == mask.shape[0] or box[3] == mask.shape[1])
+
+
 def body_covariance(ray: np.ndarray, fx: float, baseline_m: float, dsig: float, n_px: int | None = None) -> np.ndarray:
     """World covariance of a body-fit centre seen along ``ray`` (camera to centre, world): the
     centroid's noise along the ray (position_sigma_m: stereo depth), or less for a mask of
@@ -145,6 +151,14 @@ class SlamConfig:
     # 1.14), and the smoother's lag 40 instead of 15 too (0.80 / 1.03, 0.85 / 1.15)
     target_accel_sigma: float = 2.0
     target_speed_sigma: float = 5.0
+    # the same for a flying helicopter or UAV (sim.format.AIRCRAFT_CLASSES; a parked one takes the
+    # ground's): the simulator's aircraft weave at 5-17 m/s^2 and fly at 20-36 m/s, where ground
+    # vehicles turn at under 1.5 m/s^2. Session 17, target RMSE mean over the six air-threat
+    # sequences (GT priors, the border rule below on), accel / speed sigma 2 / 5 (the ground's):
+    # 1.81 m; 5 / 5: 1.61; 10 / 5: 1.54; 15 / 5: 1.50; 10 / 30: 1.49; 10 / 15 (these): 1.47;
+    # 15 / 15: 1.49; 20 / 15: 1.46 m (better than 2 / 5 on all six each time)
+    target_accel_sigma_air: float = 10.0
+    target_speed_sigma_air: float = 15.0
     # a new mask that no track's warped mask overlaps may still be a target seen before (after an
     # occlusion longer than the mask gap): it takes the track of the same class whose filter
     # predicts it within the chi-square gate, if that track was last seen at most this many frames ago
@@ -194,6 +208,16 @@ class SlamConfig:
     # the offset-corrected centroid; "" = the centroid alone
     body_templates: str = str(DEFAULT_TEMPLATES)
     body_yaws: int = 12  # headings screened while a target's heading is unknown
+    # a mask cut by the image border whose body fit fails: its centroid still measures the target
+    # (True), or the track takes nothing from it and keeps its vote (False). A target entering the
+    # view shows a sliver whose centroid is metres off (convoy seed 14: a truck's first 48 px at
+    # 81 m, 17 m short), and a filter started there holds a wrong velocity, so the wrong heading,
+    # for 20 frames. Session 17, GT priors, the 24 sequences (`python -m eval.sweep --seqs
+    # runs/evalset/* runs/holdout/* --set cut_centroids=true`, then false): target RMSE median
+    # 0.556 -> 0.542 m, mean 1.027 -> 0.965 m, better on 13, worse on 3 (by at most 0.07 m);
+    # IDF1 median 0.931 -> 0.926 (the frames it skips are misses). Reporting the filter's
+    # prediction on those frames instead kept IDF1 (0.927) but gave back half the gain (mean 0.991)
+    cut_centroids: bool = False
     # the IMU's prior on each frame-to-frame motion (loose mode). The rotation sigma is about what
     # the gyro's noise and an uncorrected 2e-3 rad/s bias leave over a 0.1 s interval (0.012 deg);
     # 0.3 deg left the far-range UAV's rotation to its vision. ATE, GT priors, 60 frames, sigma
@@ -316,7 +340,7 @@ class SlamConfig:
                 f"far_depth_m ({self.far_depth_m}) must be >= max_depth_m ({self.max_depth_m}); "
                 "equal to it turns the far-point fallback off"
             )
-        for name in ("target_accel_sigma", "target_speed_sigma"):
+        for name in ("target_accel_sigma", "target_speed_sigma", "target_accel_sigma_air", "target_speed_sigma_air"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.imu_velocity_gain <= 1:
@@ -1032,6 +1056,8 @@ class DynamicSLAM:
                 c = fit
                 ray = c - self.X[-1][:3, 3]
                 cov = body_covariance(ray, self.K[0, 0], self.meta.baseline_m, dsig, n_px)
+            elif not cfg.cut_centroids and cut_by_border(masks[tag]):
+                continue
             if cfg.target_gate > 0 and track.hits >= cfg.min_hits and track.filter is not None:
                 _, xp, Pp = track.filter.predict(t_s)
                 S = Pp[:3, :3] + (np.eye(3) * sigma**2 if cov is None else cov)
@@ -1039,23 +1065,29 @@ class DynamicSLAM:
                 if float(y @ np.linalg.solve(S, y)) > cfg.target_gate:
                     self.gated += 1
                     continue  # the track coasts on its prediction
+            air = track.class_id in fmt.AIRCRAFT_CLASSES and (moving or not tests)  # a parked one stays put
             if track.filter is None:
-                track.filter = CVFilter(c, sigma, cfg.target_accel_sigma, cfg.target_speed_sigma)
+                track.filter = CVFilter(c, sigma, 0.0, cfg.target_speed_sigma_air if air else cfg.target_speed_sigma)
+            track.filter.q = (cfg.target_accel_sigma_air if air else cfg.target_accel_sigma) ** 2
             track.filter.update(t_s, c, sigma, bool(moving) if tests else None, cov=cov)
             track.hits += 1
             vel = self.object_velocity.pop(track.id, None)
             if vel is not None and moving:
                 track.filter.update_velocity(*vel)
-            p, v = track.filter.position, track.filter.velocity
-            rng = cfg.max_target_range_m
-            far = rng > 0 and float(np.linalg.norm(p - self.X[-1][:3, 3])) > rng
-            self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving], far=far)
-            if self.smoother is not None:
-                for row, x in self.smoother.add(track.id, len(self.rows) - 1, track.filter):
-                    self.rows.f[row] = x
+            self._target_row(k, track, moving)
         if self.smoother is not None:  # tracks past the gap never come back: their states are final
             gone = [tid for tid in self.smoother.hist if k - self.tracker.tracks[tid].last_frame > self.tracker.max_gap]
             for row, x in self.smoother.end(gone):
+                self.rows.f[row] = x
+
+    def _target_row(self, k: int, track, moving: int) -> None:
+        """The map's row of a track at frame k: its filter's state (smoothed later)."""
+        p, v = track.filter.position, track.filter.velocity
+        rng = self.cfg.max_target_range_m
+        far = rng > 0 and float(np.linalg.norm(p - self.X[-1][:3, 3])) > rng
+        self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving], far=far)
+        if self.smoother is not None:
+            for row, x in self.smoother.add(track.id, len(self.rows) - 1, track.filter):
                 self.rows.f[row] = x
 
     def _body(
@@ -1098,8 +1130,7 @@ class DynamicSLAM:
         )
         # the centroid of a target cut by the image border is metres off: there the fit is
         # checked against its start (the track's prediction) instead
-        box = bbox(mask)
-        cut = box is not None and (box[0] == 0 or box[2] == 0 or box[1] == mask.shape[0] or box[3] == mask.shape[1])
+        cut = cut_by_border(mask)
         if fit is None or np.linalg.norm(fit.centre - (start if cut else c)) > BODY_MAX_SHIFT_M:
             return None
         self.body_fits += 1

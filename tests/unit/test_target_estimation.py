@@ -298,6 +298,32 @@ def test_a_mask_too_small_to_place_gives_no_measurement_but_keeps_its_vote():
         assert (tr.hits == 1) == placed and (tr.filter is not None) == placed
 
 
+def test_a_mask_cut_by_the_image_border_gives_no_centroid_measurement():
+    """A target entering at the image's right border shows a sliver whose centroid is metres off
+    (its centre lies outside the image). Without a body fit to place it, the track keeps the
+    vote but takes no position (SlamConfig.cut_centroids); the same mask inside the image, or
+    with cut_centroids on, is placed."""
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    for at_border, cut_centroids, placed in ((True, False, False), (False, False, True), (True, True, True)):
+        slam = DynamicSLAM(
+            meta, SlamConfig(imu="off", class_offsets="", body_templates="", cut_centroids=cut_centroids)
+        )
+        slam.X, slam.t_ns = [np.eye(4)], [0]
+        mask = np.zeros((240, 320), bool)
+        if at_border:
+            mask[100:118, 312:] = True  # 8 px of it inside, the rest beyond the border
+        else:
+            mask[100:118, 200:208] = True
+        depth = np.where(mask, 30.0, 0.0).astype(np.float32)
+        slam._masks = {5: mask}
+        pri = SimpleNamespace(detections=[{"id": 5, "class_id": 8}])
+        slam._objects(0, pri, np.where(mask, 5, 0), depth, None)
+        (tr,) = slam.tracker.tracks.values()
+        assert tr.votes[8] == 1
+        assert (tr.hits == 1) == placed and (tr.filter is not None) == placed, (at_border, cut_centroids)
+
+
 def test_a_target_beyond_the_stereo_range_is_tracked_but_not_reported(tmp_path):
     """A confirmed track measured 200 m away takes the measurement (its filter moves, its hits
     count) but neither the online estimate nor targets.csv report it; at 30 m, or with the limit
@@ -335,7 +361,7 @@ def test_a_negative_target_range_is_refused():
 def test_target_filter_settings_are_checked():
     import pytest
 
-    for name in ("target_accel_sigma", "target_speed_sigma"):
+    for name in ("target_accel_sigma", "target_speed_sigma", "target_accel_sigma_air", "target_speed_sigma_air"):
         with pytest.raises(ValueError, match=name):
             SlamConfig(**{name: 0.0}).resolved()
     f = CVFilter(np.zeros(3), 1.0, accel_sigma=3.0, speed_sigma=12.0)
