@@ -476,8 +476,9 @@ class _Scene:
         """Front depth of the points per cell (inf where none), holes of one cell closed."""
         return self.render_cam((P_w - self.T[:3, 3]) @ self.T[:3, :3])
 
-    def render_cam(self, Pc: np.ndarray) -> np.ndarray:
-        """render() of points already in the camera frame."""
+    def render_cam(self, Pc: np.ndarray, far_first: bool = False) -> np.ndarray:
+        """render() of points already in the camera frame; ``far_first``: they come in order of
+        falling depth already (the z-buffer then needs no sort)."""
         z = Pc[:, 2]
         zs = np.where(z > 1e-6, z, np.nan)
         u = self.K[0, 0] * Pc[:, 0] / zs + self.K[0, 2]
@@ -490,8 +491,11 @@ class _Scene:
         idx, zi = ri[inside] * self.wc + ci[inside], z[ok][inside]
         # the z-buffer: written far to near, each cell keeps the last, nearest write (the same as
         # np.minimum.at, 3x faster; numpy assigns repeated indices in order)
-        o = np.argsort(zi)[::-1]
-        Z[idx[o]] = zi[o]
+        if far_first:
+            Z[idx] = zi
+        else:
+            o = np.argsort(zi)[::-1]
+            Z[idx[o]] = zi[o]
         Z = Z.reshape(self.hc, self.wc)
         filled = cv2.erode(np.where(np.isfinite(Z), Z, 1e6).astype(np.float32), np.ones((3, 3), np.uint8))
         C = np.isfinite(Z)
@@ -509,18 +513,25 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
     cost, done = np.inf, 0
     swept, c_swept = None, None
     last, damp = None, 1.0
-    # in the camera frame Q + c is Q R + (c - t) R: the body's points turn once per heading
+    # in the camera frame Q + c is Q R + (c - t) R: the body's points turn once per heading, and
+    # a shift adds one depth to them all, so their order far to near (the z-buffer's) is fixed too
     Qc = Q @ R_wc
+    Qc = Qc[np.argsort(-Qc[:, 2], kind="stable")]
     Sc = S @ R_wc if S is not None else None
+    if Sc is not None:
+        Sc = Sc[np.argsort(-Sc[:, 2], kind="stable")]
     t_wc = scene.T[:3, 3]
     for done in range(1, iters + 1):  # noqa: B007 - the count is reported
-        Z = scene.render_cam(Qc + (c - t_wc) @ R_wc)
+        Z = scene.render_cam(Qc + (c - t_wc) @ R_wc, far_first=True)
         C = np.isfinite(Z)
         M = scene.M
         # the mask must lie in the envelope (a gun may point anywhere it swept); free space must not
         # hold the occupied body
         if S is not None and (swept is None or np.linalg.norm(c - c_swept) > m_per_cell):
-            swept, c_swept = np.isfinite(scene.render_cam(Sc + (c - t_wc) @ R_wc)), c.copy()  # re-drawn per cell moved
+            swept, c_swept = (
+                np.isfinite(scene.render_cam(Sc + (c - t_wc) @ R_wc, far_first=True)),
+                c.copy(),
+            )  # re-drawn per cell moved
         E = C if S is None else C | swept
         uncovered = M & ~E
         free = C & ~M & (scene.Db >= 0) & (scene.Db > Z + CARVE_MARGIN_M)

@@ -314,7 +314,8 @@ def test_a_heading_search_turns_round_when_the_front_points_behind():
 
 def test_the_scene_z_buffer_keeps_the_nearest_point_of_each_cell():
     """render()'s far-to-near write gives each cell its nearest point, as np.minimum.at would,
-    and render_cam() of the same points in the camera frame gives the same depths."""
+    and render_cam() of the same points in the camera frame gives the same depths, sorted by it
+    or handed over in order."""
     from perception.slam.bodies import _Scene
 
     mask, depth, T = _view(CENTRE, 0.3)
@@ -335,3 +336,8 @@ def test_the_scene_z_buffer_keeps_the_nearest_point_of_each_cell():
     assert hit.sum() > 50
     np.testing.assert_array_equal(Z[hit], ref[hit])  # cells a point fell in: the nearest one
     np.testing.assert_allclose(scene.render_cam(Pc), Z)
+    # points handed over far to near need no sort; shifted, they keep that order (as _fit_at uses)
+    Ps = Pc[np.argsort(-Pc[:, 2], kind="stable")]
+    np.testing.assert_array_equal(scene.render_cam(Ps, far_first=True), Z)
+    shift = np.array([0.4, -0.2, 0.7])
+    np.testing.assert_array_equal(scene.render_cam(Ps + shift, far_first=True), scene.render_cam(Pc + shift))

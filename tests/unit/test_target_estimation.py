@@ -324,6 +324,41 @@ def test_a_mask_cut_by_the_image_border_gives_no_centroid_measurement():
         assert (tr.hits == 1) == placed and (tr.filter is not None) == placed, (at_border, cut_centroids)
 
 
+def test_a_flying_aircrafts_filter_allows_its_manoeuvres():
+    """A new UAV or helicopter track (not yet tested still) gets the aircraft's white
+    acceleration and start-speed sigmas; a ground vehicle, and an aircraft its moving tests call
+    parked, the ground's."""
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    cfg = SlamConfig(
+        imu="off", class_offsets="", body_templates="", target_accel_sigma_air=9.0, target_speed_sigma_air=14.0
+    )
+    for cls, parked, q, speed_var in (
+        (5, False, 81.0, 196.0),
+        (4, False, 81.0, 196.0),
+        (8, False, 4.0, 25.0),
+        (4, True, 4.0, 25.0),
+    ):
+        slam = DynamicSLAM(meta, cfg)
+        slam.X, slam.t_ns = [np.eye(4)], [0]
+        P = np.array([0.0, 0.0, 30.0])
+        mask = _mask_at(K, P)
+        depth = np.where(mask, P[2], 0.0).astype(np.float32)
+        slam._masks = {5: mask}
+        if parked:  # its track already said still by the moving tests
+            tr = Track(1)
+            slam.tracker.tracks[1] = tr
+            slam.tracker.next_id = 2
+            tr.last_mask = mask
+            tr.last_frame = -1
+            slam.moving[1] = [False, False, False]
+        pri = SimpleNamespace(detections=[{"id": 5, "class_id": cls}])
+        slam._objects(0, pri, np.where(mask, 5, 0), depth, None)
+        (tr,) = slam.tracker.tracks.values()
+        assert tr.filter.q == q, (cls, parked)
+        assert tr.filter.speed_var == speed_var, (cls, parked)
+
+
 def test_a_target_beyond_the_stereo_range_is_tracked_but_not_reported(tmp_path):
     """A confirmed track measured 200 m away takes the measurement (its filter moves, its hits
     count) but neither the online estimate nor targets.csv report it; at 30 m, or with the limit
