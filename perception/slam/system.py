@@ -105,12 +105,12 @@ def body_covariance(ray: np.ndarray, fx: float, baseline_m: float, dsig: float, 
     """World covariance of a body-fit centre seen along ``ray`` (camera to centre, world): the
     centroid's noise along the ray (position_sigma_m: stereo depth), or less for a mask of
     ``n_px`` pixels (the constants above; an unrefined mask's disparity, ``dsig`` over 0.1 px,
-    keeps at least SGM's 0.25 px), and BODY_SIGMA_M across it."""
+    keeps at least ``dsig``), and BODY_SIGMA_M across it."""
     d = float(np.linalg.norm(ray))
     u = ray / max(d, 1e-9)
     along = position_sigma_m(d, fx, baseline_m, dsig)
     if n_px is not None and n_px > 0:
-        ds = max(BODY_DISPARITY_PX_SQRT_N / np.sqrt(n_px), BODY_DISPARITY_FLOOR_PX, 0.25 if dsig > 0.1 else 0.0)
+        ds = max(BODY_DISPARITY_PX_SQRT_N / np.sqrt(n_px), BODY_DISPARITY_FLOOR_PX, dsig if dsig > 0.1 else 0.0)
         along = min(along, BODY_FLOOR_M + d * d * ds / (fx * max(baseline_m, 1e-6)))
     return BODY_SIGMA_M**2 * np.eye(3) + (along**2 - BODY_SIGMA_M**2) * np.outer(u, u)
 
@@ -218,6 +218,15 @@ class SlamConfig:
     # IDF1 median 0.931 -> 0.926 (the frames it skips are misses). Reporting the filter's
     # prediction on those frames instead kept IDF1 (0.927) but gave back half the gain (mean 0.991)
     cut_centroids: bool = False
+    # the disparity noise (px) of a target whose disparity plane was refused (it keeps SGM's depth:
+    # a tiny, hidden or weakly textured mask; a refined one takes 0.08 px). SGM's median over such a
+    # mask can err by px: urban seed 12's truck, 60-70 px behind walls, came out 13-27 m short of
+    # 65 m. Session 17, GT priors, the 24 sequences (`--set unrefined_disparity_sigma_px=S`),
+    # target RMSE median / mean: 0.25 px (SGM's sigma, before) 0.542 / 0.881 m; 0.5 (this) 0.502 /
+    # 0.866 m, better on 17, worse on 7 (air-threat's by up to 0.05 m), IDF1 median 0.928 -> 0.931;
+    # 1.0 0.512 / 0.862 m. Such masks left out instead (a vote only): 0.682 / 0.843 m (default's
+    # parked targets lost measurements they needed: seed 12 0.40 -> 0.70 m)
+    unrefined_disparity_sigma_px: float = 0.5
     # the IMU's prior on each frame-to-frame motion (loose mode). The rotation sigma is about what
     # the gyro's noise and an uncorrected 2e-3 rad/s bias leave over a 0.1 s interval (0.012 deg);
     # 0.3 deg left the far-range UAV's rotation to its vision. ATE, GT priors, 60 frames, sigma
@@ -340,7 +349,13 @@ class SlamConfig:
                 f"far_depth_m ({self.far_depth_m}) must be >= max_depth_m ({self.max_depth_m}); "
                 "equal to it turns the far-point fallback off"
             )
-        for name in ("target_accel_sigma", "target_speed_sigma", "target_accel_sigma_air", "target_speed_sigma_air"):
+        for name in (
+            "target_accel_sigma",
+            "target_speed_sigma",
+            "target_accel_sigma_air",
+            "target_speed_sigma_air",
+            "unrefined_disparity_sigma_px",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.imu_velocity_gain <= 1:
@@ -1046,7 +1061,7 @@ class DynamicSLAM:
             if self.offsets:
                 c = corrected_centre(c, track.class_id, self.offsets, vel, self.X[-1][:3, 3])
             dist = float(np.linalg.norm(c - self.X[-1][:3, 3]))
-            dsig = 0.08 if tag in self._refined else 0.25
+            dsig = 0.08 if tag in self._refined else cfg.unrefined_disparity_sigma_px
             sigma = position_sigma_m(dist, self.K[0, 0], self.meta.baseline_m, disparity_sigma_px=dsig)
             cov = None
             tb = self._tic()

@@ -252,6 +252,10 @@ def test_body_covariance_is_loose_along_the_ray_and_tight_across():
     np.testing.assert_allclose(u @ body_covariance(ray, 381.0, 0.4, 0.08, n_px=40) @ u, along**2, rtol=1e-9)
     unrefined = u @ body_covariance(ray, 381.0, 0.4, 0.25, n_px=900) @ u
     assert unrefined > big
+    # an unrefined mask's fit keeps its own disparity noise, however many pixels it has
+    looser = u @ body_covariance(ray, 381.0, 0.4, 0.5, n_px=10000) @ u
+    np.testing.assert_allclose(np.sqrt(looser), position_sigma_m(50.0, 381.0, 0.4, 0.5), rtol=1e-9)
+    assert looser > unrefined
 
 
 def test_a_confirmed_track_refuses_a_measurement_its_filter_cannot_explain():
@@ -396,7 +400,13 @@ def test_a_negative_target_range_is_refused():
 def test_target_filter_settings_are_checked():
     import pytest
 
-    for name in ("target_accel_sigma", "target_speed_sigma", "target_accel_sigma_air", "target_speed_sigma_air"):
+    for name in (
+        "target_accel_sigma",
+        "target_speed_sigma",
+        "target_accel_sigma_air",
+        "target_speed_sigma_air",
+        "unrefined_disparity_sigma_px",
+    ):
         with pytest.raises(ValueError, match=name):
             SlamConfig(**{name: 0.0}).resolved()
     f = CVFilter(np.zeros(3), 1.0, accel_sigma=3.0, speed_sigma=12.0)
