@@ -1081,28 +1081,25 @@ class DynamicSLAM:
                     self.gated += 1
                     continue  # the track coasts on its prediction
             air = track.class_id in fmt.AIRCRAFT_CLASSES and (moving or not tests)  # a parked one stays put
+            accel = cfg.target_accel_sigma_air if air else cfg.target_accel_sigma
             if track.filter is None:
-                track.filter = CVFilter(c, sigma, 0.0, cfg.target_speed_sigma_air if air else cfg.target_speed_sigma)
-            track.filter.q = (cfg.target_accel_sigma_air if air else cfg.target_accel_sigma) ** 2
+                track.filter = CVFilter(c, sigma, accel, cfg.target_speed_sigma_air if air else cfg.target_speed_sigma)
+            track.filter.q = accel**2  # the track's class vote and its moving tests may change
             track.filter.update(t_s, c, sigma, bool(moving) if tests else None, cov=cov)
             track.hits += 1
             vel = self.object_velocity.pop(track.id, None)
             if vel is not None and moving:
                 track.filter.update_velocity(*vel)
-            self._target_row(k, track, moving)
+            p, v = track.filter.position, track.filter.velocity
+            rng = cfg.max_target_range_m
+            far = rng > 0 and float(np.linalg.norm(p - self.X[-1][:3, 3])) > rng
+            self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving], far=far)
+            if self.smoother is not None:
+                for row, x in self.smoother.add(track.id, len(self.rows) - 1, track.filter):
+                    self.rows.f[row] = x
         if self.smoother is not None:  # tracks past the gap never come back: their states are final
             gone = [tid for tid in self.smoother.hist if k - self.tracker.tracks[tid].last_frame > self.tracker.max_gap]
             for row, x in self.smoother.end(gone):
-                self.rows.f[row] = x
-
-    def _target_row(self, k: int, track, moving: int) -> None:
-        """The map's row of a track at frame k: its filter's state (smoothed later)."""
-        p, v = track.filter.position, track.filter.velocity
-        rng = self.cfg.max_target_range_m
-        far = rng > 0 and float(np.linalg.norm(p - self.X[-1][:3, 3])) > rng
-        self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving], far=far)
-        if self.smoother is not None:
-            for row, x in self.smoother.add(track.id, len(self.rows) - 1, track.filter):
                 self.rows.f[row] = x
 
     def _body(
