@@ -172,8 +172,13 @@ class SlamConfig:
     # a confirmed track refuses a position measurement whose innovation exceeds this chi-square
     # value (3 dof; 0 = no gate): a mask that merged two targets or took in another one. Target RMSE
     # with learned priors, no gate / 16.3 / 30: convoy 3.47 / 2.52 / 2.71 m, urban 3.88 / 3.51 /
-    # 3.47 m, default 1.33 / 1.67 / 1.33 m, air-threat 3.83 / 3.36 / 3.83 m; GT priors unchanged by 30
-    target_gate: float = 30.0
+    # 3.47 m, default 1.33 / 1.67 / 1.33 m, air-threat 3.83 / 3.36 / 3.83 m; GT priors unchanged by 30.
+    # Session 17, with the sigmas above and below better matched to the errors, 30 -> 16.3 (the
+    # 99.9 % quantile; `--set target_gate=G`): GT priors, the 24 sequences, target RMSE median 0.502
+    # both, mean 0.866 -> 0.838 m (5 better, 2 worse by under 0.02 m; 60: mean 0.899 m); learned
+    # priors, session 16's 16 sequences, median 0.843 -> 0.794 m, mean 1.100 -> 1.045 m (6 better,
+    # 3 worse by under 0.03 m), IDF1 median 0.931 / 0.817 unchanged / 0.814
+    target_gate: float = 16.3
     # a mask of fewer pixels gives its track no position measurement (its class vote still
     # counts): at 640x480 that is under ~6x6 px, a target 150 m away, where the mask's disparity
     # (1-1.5 px) cannot be fitted and SGM's errs by tens of metres; the learned detector, which runs
