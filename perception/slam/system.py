@@ -177,7 +177,7 @@ class SlamConfig:
     # 99.9 % quantile; `--set target_gate=G`): GT priors, the 24 sequences, target RMSE median 0.502
     # both, mean 0.866 -> 0.838 m (5 better, 2 worse by under 0.02 m; 60: mean 0.899 m); learned
     # priors, session 16's 16 sequences, median 0.843 -> 0.794 m, mean 1.100 -> 1.045 m (6 better,
-    # 3 worse by under 0.03 m), IDF1 median 0.931 / 0.817 unchanged / 0.814
+    # 3 worse by under 0.03 m); IDF1 median, GT priors 0.931 both, learned 0.817 -> 0.814
     target_gate: float = 16.3
     # a mask of fewer pixels gives its track no position measurement (its class vote still
     # counts): at 640x480 that is under ~6x6 px, a target 150 m away, where the mask's disparity
