@@ -153,7 +153,8 @@ class SlamConfig:
     target_speed_sigma: float = 5.0
     # the same for a flying helicopter or UAV (sim.format.AIRCRAFT_CLASSES; a parked one takes the
     # ground's): the simulator's aircraft weave at 5-17 m/s^2 and fly at 20-36 m/s, where ground
-    # vehicles turn at under 1.5 m/s^2. Session 17, target RMSE mean over the six air-threat
+    # vehicles reach about 1.5 m/s^2 at most (ground-truth velocities, air-threat seeds 10-11,
+    # convoy seed 14, default seed 10). Session 17, target RMSE mean over the six air-threat
     # sequences (GT priors, the border rule below on), accel / speed sigma 2 / 5 (the ground's):
     # 1.81 m; 5 / 5: 1.61; 10 / 5: 1.54; 15 / 5: 1.50; 10 / 30: 1.49; 10 / 15 (these): 1.47;
     # 15 / 15: 1.49; 20 / 15: 1.46 m (better than 2 / 5 on all six each time)
