@@ -265,15 +265,18 @@ class LagSmoother:
     the filtered state corrected backwards by the later measurements,
     x_s(k) = x(k) + C(k) (x_s(k+1) - x_pred(k+1)), C(k) = P(k) F^T P_pred(k+1)^-1.
     The online estimate of a frame stays the causal filter's; the map gets the smoothed one,
-    which removes most of the filter's lag when a moving target is first seen. Memory is
-    bounded: ``lag`` states per live track.
+    which removes most of the filter's lag when a moving target is first seen. A target that
+    stands still is a landmark of the map: ``add(..., hold=N)`` keeps up to N of its states, so
+    that at the track's end (or when it moves) one backward pass gives every row the estimate
+    of all its measurements, not just of the ``lag`` after it. Memory is bounded: ``lag`` states
+    per live track, ``hold`` per held one.
     """
 
     def __init__(self, lag: int = 15):
         self.lag = lag
         self.hist: dict[int, list[dict]] = {}
 
-    def add(self, tid: int, row: int, f: CVFilter) -> list[tuple[int, np.ndarray]]:
+    def add(self, tid: int, row: int, f: CVFilter, hold: int = 0) -> list[tuple[int, np.ndarray]]:
         out = []
         if self.hist.get(tid) and f.predicted is None:  # no prediction links it to the last state
             out = self._finish(tid)
@@ -283,9 +286,11 @@ class LagSmoother:
             h[-1]["C"] = h[-1]["P"] @ F.T @ np.linalg.pinv(Pp)
             h[-1]["x_next_pred"] = xp
         h.append({"row": row, "x": f.x.copy(), "P": f.P.copy()})
-        if len(h) > self.lag:
+        excess = len(h) - max(self.lag, hold)
+        if excess > 0:  # one backward pass finalises every state past the lag
             xs = self._backward(h)
-            out.append((h.pop(0)["row"], xs[0]))
+            out += [(e["row"], x) for e, x in zip(h[:excess], xs[:excess], strict=True)]
+            del h[:excess]
         return out
 
     @staticmethod

@@ -141,6 +141,16 @@ class SlamConfig:
     # the global map's target states are smoothed backwards over this many later frames (fixed-lag
     # RTS, perception/slam/objects.py LagSmoother); 0 = the causal filter's states, as online
     target_lag: int = 15
+    # a target tested static is a landmark of the map: its states are held (up to this many) and
+    # smoothed over the whole track when it ends or moves, so every row takes the estimate of all
+    # its measurements, not just of the target_lag frames after it. The online estimate stays the
+    # causal filter's. Session 18, target RMSE median / mean (`python -m eval.sweep --set
+    # static_lag=N`), 0 -> 600: GT priors, the 24 sequences, 0.502 / 0.838 -> 0.485 / 0.823 m
+    # (better on 15, worse on 7 by at most 0.04 m); learned priors (the shipped model), the 16
+    # evaluation sequences, 0.794 / 1.045 -> 0.752 / 1.043 m (better on 8, worse on 5: air-threat
+    # seed 12's launcher, 1.37 -> 1.90 m, its near views biased short); IDF1 unchanged. 0 = the
+    # target_lag for all
+    static_lag: int = 600
     # the targets' constant-velocity filters (objects.CVFilter): the white acceleration's sigma
     # (m/s^2) and the sigma of a new track's velocity (m/s, started at zero). Session 12, target
     # RMSE median / mean over the 16 evaluation and the 8 held-out sequences (GT priors, gyro bias
@@ -1101,7 +1111,8 @@ class DynamicSLAM:
             far = rng > 0 and float(np.linalg.norm(p - self.X[-1][:3, 3])) > rng
             self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving], far=far)
             if self.smoother is not None:
-                for row, x in self.smoother.add(track.id, len(self.rows) - 1, track.filter):
+                hold = cfg.static_lag if (tests and not moving) else 0
+                for row, x in self.smoother.add(track.id, len(self.rows) - 1, track.filter, hold):
                     self.rows.f[row] = x
         if self.smoother is not None:  # tracks past the gap never come back: their states are final
             gone = [tid for tid in self.smoother.hist if k - self.tracker.tracks[tid].last_frame > self.tracker.max_gap]

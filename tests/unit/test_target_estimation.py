@@ -83,6 +83,46 @@ def test_fixed_lag_smoothing_beats_the_filter():
     assert rs < 0.8 * rf, (rs, rf)
 
 
+def test_a_static_track_is_held_and_smoothed_over_its_whole_length():
+    """A target tested static keeps its states until the track ends (``hold``): every row then
+    takes the estimate of all the measurements, the batch solution, where the lag alone leaves
+    the early rows with the few measurements of their first frames. Once it moves, the states
+    past the lag are finalised at once."""
+    rng = np.random.default_rng(8)
+    n, sigma = 40, 1.0
+    t = np.arange(n) * 0.1
+    truth = np.array([30.0, -12.0, 2.0])
+    z = truth + rng.normal(scale=sigma, size=(n, 3))
+    f, sm = CVFilter(z[0], sigma), LagSmoother(3)
+    out = {}
+    for k in range(n):
+        f.update(t[k], z[k], sigma, False)  # tested static
+        out.update(sm.add(2, k, f, hold=600))
+    assert not out, "a held track gives back no row before it ends"
+    out.update(sm.flush())
+    smoothed = np.array([out[k] for k in range(n)])
+    np.testing.assert_allclose(smoothed[:, :3], np.broadcast_to(f.x[:3], (n, 3)), atol=1e-3)
+    assert np.linalg.norm(f.x[:3] - truth) < 3 * sigma / np.sqrt(n)
+    # the same measurements with the lag alone: the first rows are finalised from their first frames
+    f2, sm2, lagged = CVFilter(z[0], sigma), LagSmoother(3), {}
+    for k in range(n):
+        f2.update(t[k], z[k], sigma, False)
+        lagged.update(sm2.add(2, k, f2))
+    lagged.update(sm2.flush())
+    lag_err = np.array([np.linalg.norm(lagged[k][:3] - truth) for k in range(n)])
+    held_err = np.linalg.norm(smoothed[:, :3] - truth, axis=1)
+    assert np.sqrt(np.mean(held_err**2)) < np.sqrt(np.mean(lag_err**2))
+    assert lag_err[0] > 2 * held_err[0]
+    # hold released (it moves): all but the last `lag` states come back in one call
+    f3, sm3 = CVFilter(z[0], sigma), LagSmoother(3)
+    for k in range(10):
+        f3.update(t[k], z[k], sigma, None)
+        assert not sm3.add(4, k, f3, hold=600)
+    f3.update(t[10], z[10], sigma, True)
+    back = sm3.add(4, 10, f3, hold=0)
+    assert [r for r, _ in back] == list(range(8)) and len(sm3.hist[4]) == 3
+
+
 def test_smoother_turns_with_the_world():
     rng = np.random.default_rng(5)
     t, _, z = _track(rng, n=12)
