@@ -43,6 +43,7 @@ class Track:
     hits: int = 0  # position measurements the filter took
     yaw: float | None = None  # heading (rad, world) the body fit uses
     heading: object | None = None  # bodies.HeadingSearch while the heading is being searched
+    flip: list = field(default_factory=list)  # (the heading's fit cost, the half turn's) per view
 
     @property
     def class_id(self) -> int:

@@ -40,7 +40,7 @@ import numpy as np
 from perception.priors import FilePriors, FramePriors, GTPriors, PriorsSource
 from perception.slam import frontend as fe
 from perception.slam.backend import WindowFrame, WindowSmoother
-from perception.slam.bodies import DEFAULT_TEMPLATES, HeadingSearch, fit_body, load_templates
+from perception.slam.bodies import DEFAULT_TEMPLATES, SLEWING_CLASSES, HeadingSearch, fit_body, load_templates
 from perception.slam.imu import (
     ImuStream,
     combined_params,
@@ -151,6 +151,27 @@ class SlamConfig:
     # seed 12's launcher, 1.37 -> 1.90 m, its near views biased short); IDF1 unchanged. 0 = the
     # target_lag for all
     static_lag: int = 600
+    # a parked target's heading, once the search has settled it (bodies.HeadingSearch, from its
+    # first ~10 frames), is checked against its half turn as the viewpoint changes: each later
+    # frame also fits the body turned round, and when over the last flip_views frames the turned
+    # body's mean fit cost is lower by flip_margin and the heading's own mean is under
+    # flip_max_cost (a body that explains its views; an occluded one's costs, 1.5-2.5, told front
+    # from back wrongly), the heading turns round. Not for the tank, whose turret slews (its gun
+    # tells front from back, bodies.slew_direction). 0 = no check. A throwaway script fitting all
+    # 12 headings in every 2nd frame of the 24 sequences' parked targets (GT masks, stereo depth)
+    # found the true heading's mean cost below its half turn's on 36 of the 41 that are not tanks.
+    # Session 18, target RMSE median / mean (`python -m eval.sweep --set flip_views=N`), 0 -> 4:
+    # GT priors, the 24 sequences, 0.485 / 0.823 -> 0.472 / 0.816 m (better on 8: urban seed 3
+    # 1.135 -> 1.057, air-threat seed 2 1.752 -> 1.685; worse on 4 by at most 0.011 m; a margin of
+    # 0.02 without the cost cap turned default seed 14's half-hidden helicopter round, 0.41 ->
+    # 0.88 m, and swung launchers, nearly symmetric, back and forth); learned priors, the 16
+    # evaluation sequences, median 0.752 both, mean 1.043 both. With the true half turn given to
+    # every settled heading (an oracle) the 24 would give 0.476 / 0.768 m. It costs a fit per such
+    # target and frame (body fit 20 -> 32 ms a frame on the endurance run; frames/s unchanged, the
+    # pipeline's other thread is the longer)
+    flip_views: int = 4
+    flip_margin: float = 0.1
+    flip_max_cost: float = 1.0
     # the targets' constant-velocity filters (objects.CVFilter): the white acceleration's sigma
     # (m/s^2) and the sigma of a new track's velocity (m/s, started at zero). Session 12, target
     # RMSE median / mean over the 16 evaluation and the 8 held-out sequences (GT priors, gyro bias
@@ -357,6 +378,9 @@ class SlamConfig:
             "imu_max_jump_m",
             "inlier_sigmas",
             "mask_margin_px",
+            "static_lag",
+            "flip_views",
+            "flip_margin",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
@@ -371,6 +395,7 @@ class SlamConfig:
             "target_accel_sigma_air",
             "target_speed_sigma_air",
             "unrefined_disparity_sigma_px",
+            "flip_max_cost",
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -475,6 +500,7 @@ class DynamicSLAM:
         self.templates = load_templates(self.cfg.body_templates) if self.cfg.body_templates else {}
         self.body_fits = 0  # target measurements placed by the body fit
         self.gated = 0  # position measurements refused by the innovation gate
+        self.flips = 0  # settled headings turned half round by the views since (flip_views)
         self._t_s = 0.0  # this frame's time since the first (s)
         self._body_ms = 0.0
         self._prev: dict | None = None
@@ -1157,6 +1183,24 @@ class DynamicSLAM:
             search=search,
             slewing=static and track.heading is not None,  # parked, never seen moving: a turret slews
         )
+        if (
+            fit is not None
+            and self.cfg.flip_views > 0
+            and search is None
+            and track.heading is not None
+            and track.class_id not in SLEWING_CLASSES
+        ):
+            alt = fit_body(tpl, mask, depth, self.K, self.X[-1], start, (track.yaw + np.pi,))
+            if alt is not None:
+                track.flip.append((fit.cost, alt.cost))
+                n = self.cfg.flip_views
+                if len(track.flip) >= n:
+                    main, half = np.mean(track.flip[-n:], axis=0)
+                    if main < self.cfg.flip_max_cost and half < main - self.cfg.flip_margin:
+                        track.yaw = float((track.yaw + np.pi) % (2 * np.pi))
+                        track.flip = []
+                        self.flips += 1
+                        fit = alt
         # the centroid of a target cut by the image border is metres off: there the fit is
         # checked against its start (the track's prediction) instead
         cut = cut_by_border(mask)
@@ -1247,6 +1291,7 @@ class DynamicSLAM:
             "target_reidentifications": self.reids,
             "target_body_fits": self.body_fits,
             "target_measurements_gated": self.gated,
+            "target_headings_turned": self.flips,
             "timing": {"slam_fps": result["fps"], "seconds": result["seconds"], "per_stage_ms": timing},
             **extra,
         }

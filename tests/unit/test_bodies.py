@@ -341,3 +341,51 @@ def test_the_scene_z_buffer_keeps_the_nearest_point_of_each_cell():
     np.testing.assert_array_equal(scene.render_cam(Ps, far_first=True), Z)
     shift = np.array([0.4, -0.2, 0.7])
     np.testing.assert_array_equal(scene.render_cam(Ps + shift, far_first=True), scene.render_cam(Pc + shift))
+
+
+# a truck-like body that is not the same after a half turn: a low box and a taller cab at its front
+LOW = (np.array([0.0, 0.0, 0.0]), np.array([3.0, 1.2, 0.8]))
+CAB = (np.array([2.2, 0.0, 0.6]), np.array([0.8, 1.2, 1.4]))
+
+
+def _cab_template() -> BodyTemplate:
+    pts = []
+    for c, half in (LOW, CAB):
+        n = np.round(2 * half / VOXEL).astype(int)
+        idx = np.stack(np.meshgrid(*[np.arange(k) for k in n], indexing="ij"), -1).reshape(-1, 3)
+        surface = (idx == 0).any(1) | (idx == n - 1).any(1)
+        pts.append((idx[surface] + 0.5) * VOXEL - half + c)
+    return BodyTemplate(8, VOXEL, np.concatenate(pts))
+
+
+def _cab_view(T, yaw):
+    R = rot_z(yaw)
+    depth, which = _boxes_depth(T, [(CENTRE + R @ c, yaw, half) for c, half in (LOW, CAB)])
+    return which >= 0, depth
+
+
+@pytest.mark.parametrize("turned", [True, False])
+def test_a_settled_heading_turns_round_when_the_views_say_so(turned):
+    """A parked target whose heading search settled the wrong way round (a half turn off) is turned
+    round once the later views' fits of the half turn explain its masks better (SlamConfig
+    flip_views); settled the right way, it stays."""
+    from types import SimpleNamespace
+
+    from perception.slam.objects import Track
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    yaw = 0.6
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    slam = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", body_templates="", flip_views=4))
+    slam.templates = {8: _cab_template()}
+    tr = Track(1)
+    tr.votes[8] = 5
+    tr.heading = HeadingSearch(12)  # searched: it was never seen moving
+    tr.yaw = yaw + np.pi if turned else yaw
+    for k in range(8):
+        T = _camera(pos=(0.0, -0.3 * k, 2.0))  # the agent drives by
+        slam.X = [T]
+        mask, depth = _cab_view(T, yaw)
+        assert slam._body(tr, mask, depth, START, None, static=True) is not None
+    assert abs(np.angle(np.exp(1j * (tr.yaw - yaw)))) < 1e-6
+    assert slam.flips == (1 if turned else 0)

@@ -446,9 +446,13 @@ def test_target_filter_settings_are_checked():
         "target_accel_sigma_air",
         "target_speed_sigma_air",
         "unrefined_disparity_sigma_px",
+        "flip_max_cost",
     ):
         with pytest.raises(ValueError, match=name):
             SlamConfig(**{name: 0.0}).resolved()
+    for name in ("static_lag", "flip_views", "flip_margin"):
+        with pytest.raises(ValueError, match=name):
+            SlamConfig(**{name: -1}).resolved()
     f = CVFilter(np.zeros(3), 1.0, accel_sigma=3.0, speed_sigma=12.0)
     np.testing.assert_allclose(np.diag(f.P), [1, 1, 1, 144, 144, 144])
     assert f.q == 9.0
