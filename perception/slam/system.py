@@ -40,7 +40,14 @@ import numpy as np
 from perception.priors import FilePriors, FramePriors, GTPriors, PriorsSource
 from perception.slam import frontend as fe
 from perception.slam.backend import WindowFrame, WindowSmoother
-from perception.slam.bodies import DEFAULT_TEMPLATES, SLEWING_CLASSES, HeadingSearch, fit_body, load_templates
+from perception.slam.bodies import (
+    DEFAULT_TEMPLATES,
+    SLEWING_CLASSES,
+    HeadingSearch,
+    fit_body,
+    load_templates,
+    slew_direction,
+)
 from perception.slam.imu import (
     ImuStream,
     combined_params,
@@ -170,6 +177,17 @@ class SlamConfig:
     # target and frame (body fit 20 -> 32 ms a frame on the endurance run; frames/s unchanged, the
     # pipeline's other thread is the longer)
     flip_views: int = 4
+    # a parked tank (bodies.SLEWING_CLASSES) keeps voting its front with its gun's direction in
+    # every view after the search settled its heading (bodies.slew_direction, as during the
+    # search), and its heading turns round when the votes' sum points more than 120 deg from it
+    # (cos < -tank_front_cos: the sim's turret swings up to 119 deg off the front). Session 18,
+    # GT priors, the 24 sequences (`--set tank_front_votes=true`): convoy seed 14's tank, settled
+    # the wrong way round, 1.611 -> 0.823 m (its gun pointed 130-150 deg off its first views'
+    # front); default seed 12's, settled right, turned round (its gun's votes 140 deg off), 0.276 ->
+    # 0.278 m, IDF1 0.947 -> 0.936; the rest unchanged: mean 0.816 -> 0.783 m. Learned priors, the
+    # 16: default seed 12 1.026 -> 1.043 m, the rest unchanged
+    tank_front_votes: bool = True
+    tank_front_cos: float = 0.5
     flip_margin: float = 0.1
     flip_max_cost: float = 1.0
     # the targets' constant-velocity filters (objects.CVFilter): the white acceleration's sigma
@@ -381,6 +399,7 @@ class SlamConfig:
             "static_lag",
             "flip_views",
             "flip_margin",
+            "tank_front_cos",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
@@ -1201,6 +1220,22 @@ class DynamicSLAM:
                         track.flip = []
                         self.flips += 1
                         fit = alt
+        if (
+            fit is not None
+            and self.cfg.tank_front_votes
+            and search is None
+            and static
+            and track.heading is not None
+            and track.class_id in SLEWING_CLASSES
+        ):
+            front = slew_direction(tpl.fanned(), fit, mask, depth, self.K, self.X[-1])
+            if front is not None:
+                track.heading.add_front(*front)
+                fv = track.heading.front
+                ahead = np.array([np.cos(track.yaw), np.sin(track.yaw)])
+                if fv @ ahead < -self.cfg.tank_front_cos * np.linalg.norm(fv):  # the gun points behind
+                    track.yaw = float((track.yaw + np.pi) % (2 * np.pi))
+                    self.flips += 1
         # the centroid of a target cut by the image border is metres off: there the fit is
         # checked against its start (the track's prediction) instead
         cut = cut_by_border(mask)

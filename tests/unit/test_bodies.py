@@ -389,3 +389,30 @@ def test_a_settled_heading_turns_round_when_the_views_say_so(turned):
         assert slam._body(tr, mask, depth, START, None, static=True) is not None
     assert abs(np.angle(np.exp(1j * (tr.yaw - yaw)))) < 1e-6
     assert slam.flips == (1 if turned else 0)
+
+
+@pytest.mark.parametrize("turned", [True, False])
+def test_a_parked_tanks_settled_heading_turns_round_when_its_gun_points_behind(turned):
+    """A tank's hull is the same after a half turn, so the heading search may settle it the wrong
+    way round; its gun then keeps pointing behind in the later views, and the gun's directions
+    voted since (SlamConfig.tank_front_votes) turn the heading round. Settled the right way
+    round, the same views leave it."""
+    from types import SimpleNamespace
+
+    from perception.slam.objects import Track
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    yaw, gun_rel = 0.6, 0.9  # the gun well out to the side of the front
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    slam = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", body_templates="", tank_front_votes=True))
+    slam.templates = {TANK: _tank_template()}
+    tr = Track(1)
+    tr.votes[TANK] = 5
+    tr.heading = HeadingSearch(12)  # searched: it was never seen moving
+    tr.yaw = yaw + np.pi if turned else yaw
+    for k in range(6):
+        mask, depth, T = _tank_view(yaw, gun_rel, cam=(0.0, -0.3 * k, 6.0))
+        slam.X = [T]
+        slam._body(tr, mask, depth, START, None, static=True)
+    assert abs(np.angle(np.exp(1j * (tr.yaw - yaw)))) < 1e-6, np.degrees(tr.yaw)
+    assert slam.flips == (1 if turned else 0)
