@@ -171,7 +171,8 @@ class SlamConfig:
     # GT priors, the 24 sequences, 0.485 / 0.823 -> 0.472 / 0.816 m (better on 8: urban seed 3
     # 1.135 -> 1.057, air-threat seed 2 1.752 -> 1.685; worse on 4 by at most 0.011 m; a margin of
     # 0.02 without the cost cap turned default seed 14's half-hidden helicopter round, 0.41 ->
-    # 0.88 m, and swung launchers, nearly symmetric, back and forth); learned priors, the 16
+    # 0.88 m, and swung launchers, nearly symmetric, back and forth; with the cap, a margin of 0.05
+    # gave 0.499 / 0.785 m against this one's 0.472 / 0.783 with the tank votes below); learned priors, the 16
     # evaluation sequences, median 0.752 both, mean 1.043 both. With the true half turn given to
     # every settled heading (an oracle) the 24 would give 0.476 / 0.768 m. It costs a fit per such
     # target and frame (body fit 20 -> 32 ms a frame on the endurance run; frames/s unchanged, the
