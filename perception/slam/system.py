@@ -41,6 +41,7 @@ from perception.priors import FilePriors, FramePriors, GTPriors, PriorsSource
 from perception.slam import frontend as fe
 from perception.slam.backend import WindowFrame, WindowSmoother
 from perception.slam.bodies import (
+    CELL_VOXELS,
     DEFAULT_TEMPLATES,
     SLEWING_CLASSES,
     HeadingSearch,
@@ -178,19 +179,19 @@ class SlamConfig:
     # target and frame (body fit 20 -> 32 ms a frame on the endurance run; frames/s unchanged, the
     # pipeline's other thread is the longer)
     flip_views: int = 4
+    flip_margin: float = 0.1
+    flip_max_cost: float = 1.0
     # a parked tank (bodies.SLEWING_CLASSES) keeps voting its front with its gun's direction in
     # every view after the search settled its heading (bodies.slew_direction, as during the
     # search), and its heading turns round when the votes' sum points more than 120 deg from it
     # (cos < -tank_front_cos: the sim's turret swings up to 119 deg off the front). Session 18,
     # GT priors, the 24 sequences (`--set tank_front_votes=true`): convoy seed 14's tank, settled
-    # the wrong way round, 1.611 -> 0.823 m (its gun pointed 130-150 deg off its first views'
+    # the wrong way round, 1.611 -> 0.827 m (its gun pointed 130-150 deg off its first views'
     # front); default seed 12's, settled right, turned round (its gun's votes 140 deg off), 0.276 ->
     # 0.278 m, IDF1 0.947 -> 0.936; the rest unchanged: mean 0.816 -> 0.783 m. Learned priors, the
     # 16: default seed 12 1.026 -> 1.043 m, the rest unchanged
     tank_front_votes: bool = True
     tank_front_cos: float = 0.5
-    flip_margin: float = 0.1
-    flip_max_cost: float = 1.0
     # the targets' constant-velocity filters (objects.CVFilter): the white acceleration's sigma
     # (m/s^2) and the sigma of a new track's velocity (m/s, started at zero). Session 12, target
     # RMSE median / mean over the 16 evaluation and the 8 held-out sequences (GT priors, gyro bias
@@ -1212,10 +1213,10 @@ class DynamicSLAM:
         ):
             alt = fit_body(tpl, mask, depth, self.K, self.X[-1], start, (track.yaw + np.pi,))
             if alt is not None:
-                track.flip.append((fit.cost, alt.cost))
                 n = self.cfg.flip_views
-                if len(track.flip) >= n:
-                    main, half = np.mean(track.flip[-n:], axis=0)
+                track.flip = [*track.flip, (fit.cost, alt.cost)][-n:]  # the last n views
+                if len(track.flip) == n:
+                    main, half = np.mean(track.flip, axis=0)
                     if main < self.cfg.flip_max_cost and half < main - self.cfg.flip_margin:
                         track.yaw = float((track.yaw + np.pi) % (2 * np.pi))
                         track.flip = []
@@ -1229,7 +1230,8 @@ class DynamicSLAM:
             and track.heading is not None
             and track.class_id in SLEWING_CLASSES
         ):
-            front = slew_direction(tpl.fanned(), fit, mask, depth, self.K, self.X[-1])
+            used = tpl.fanned().coarse(CELL_VOXELS)  # the template fit_body fitted (cached)
+            front = slew_direction(used, fit, mask, depth, self.K, self.X[-1])
             if front is not None:
                 track.heading.add_front(*front)
                 fv = track.heading.front
