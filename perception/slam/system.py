@@ -174,7 +174,9 @@ class SlamConfig:
     # 0.02 without the cost cap turned default seed 14's half-hidden helicopter round, 0.41 ->
     # 0.88 m, and swung launchers, nearly symmetric, back and forth; with the cap, a margin of 0.05
     # gave 0.499 / 0.785 m against this one's 0.472 / 0.783 with the tank votes below); learned priors, the 16
-    # evaluation sequences, median 0.752 both, mean 1.043 both. With the true half turn given to
+    # evaluation sequences, median 0.752 both, mean 1.043 both. The half turn is fitted from the
+    # heading's own fit (from the track's start instead: the same but for 4 sequences, mean 0.783
+    # against 0.782 m with the tank votes). With the true half turn given to
     # every settled heading (an oracle) the 24 would give 0.476 / 0.768 m. It costs a fit per such
     # target and frame (body fit 20 -> 32 ms a frame on the endurance run; frames/s unchanged, the
     # pipeline's other thread is the longer)
@@ -1211,7 +1213,7 @@ class DynamicSLAM:
             and track.heading is not None
             and track.class_id not in SLEWING_CLASSES
         ):
-            alt = fit_body(tpl, mask, depth, self.K, self.X[-1], start, (track.yaw + np.pi,))
+            alt = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (track.yaw + np.pi,))
             if alt is not None:
                 n = self.cfg.flip_views
                 track.flip = [*track.flip, (fit.cost, alt.cost)][-n:]  # the last n views
