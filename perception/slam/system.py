@@ -191,7 +191,8 @@ class SlamConfig:
     # the wrong way round, 1.611 -> 0.827 m (its gun pointed 130-150 deg off its first views'
     # front); default seed 12's, settled right, turned round (its gun's votes 140 deg off), 0.276 ->
     # 0.278 m, IDF1 0.947 -> 0.936; the rest unchanged: mean 0.816 -> 0.783 m. Learned priors, the
-    # 16: default seed 12 1.026 -> 1.043 m, the rest unchanged
+    # 16: default seed 12 1.026 -> 1.043 m, the rest unchanged; with the votes on the template the
+    # fit used (as now), convoy seed 10 0.659 -> 0.397 m too (all 16: median 0.725, mean 1.026 m)
     tank_front_votes: bool = True
     tank_front_cos: float = 0.5
     # the targets' constant-velocity filters (objects.CVFilter): the white acceleration's sigma
