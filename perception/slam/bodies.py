@@ -322,9 +322,9 @@ class HeadingSearch:
     """The heading of a target that does not move, found over frames: each frame's fit screens
     ``per_frame`` of the candidate headings in turn (``fit_body(..., search=self)``) and adds
     their costs here, then goes on from the heading of the lowest mean cost so far. Candidates:
-    ``n`` headings around the circle; once each was screened ``rounds`` times, five around the
-    best at a quarter of the spacing; once those were screened as often, the best is kept
-    (``done``, ``best``).
+    ``n`` headings around the circle from ``start``; once each was screened ``rounds`` times, five
+    around the best at a quarter of the spacing; once those were screened as often, the best is
+    kept (``done``, ``best``).
 
     What limits it (session 7, throwaway scripts on the 16 evaluation sequences, GT masks and
     stereo depth): with the true camera poses and all 12 headings fitted on every 3rd frame, each
@@ -359,12 +359,14 @@ class HeadingSearch:
     axis 30-60 deg off (default seed 10, convoy seed 10) and targets hidden by walls but for
     100-300 pixels (urban), whose stereo depth is metres short."""
 
-    def __init__(self, n: int = 12, per_frame: int = 4, rounds: int = 2):
+    def __init__(self, n: int = 12, per_frame: int = 4, rounds: int = 2, start: float = 0.0):
         self.spacing = 2 * np.pi / n
         self.per_frame, self.rounds = per_frame, rounds
         self.fine = False
         self.front = np.zeros(2)  # evidence-weighted sum of the slewing part's world directions
-        self._start(np.array(heading_yaws(n)))
+        self.px = 0  # the largest mask (pixels) screened (kept by the caller)
+        self.coarse = -1  # index of the coarse round's best, once it is done
+        self._start((np.array(heading_yaws(n)) + start) % (2 * np.pi))
 
     def add_front(self, yaw: float, weight: float) -> None:
         """One view's direction (world yaw) of the slewing part (``slew_direction``)."""
@@ -388,6 +390,7 @@ class HeadingSearch:
         np.add.at(self.count, idx, 1)
         if not self.fine and (self.count >= self.rounds).all():
             self.fine = True
+            self.coarse = int(np.argmin(self.sum / self.count))  # the coarse round's best candidate
             self._start(self.best + self.spacing / 4 * np.arange(-2, 3))
 
     @property
@@ -581,6 +584,13 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
     return BodyFit(c, float(yaw), float(cost), done)
 
 
+def _screen(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, search: HeadingSearch) -> None:
+    """Screen this view's share of the search's headings from c0 and add their costs to it."""
+    idx = search.take()
+    screened = [_fit_at(scene, tpl, c0, search.yaws[i], SCREEN_ITERATIONS) for i in idx]
+    search.add(idx, np.array([f.cost for f in screened]))
+
+
 def slew_direction(
     tpl: BodyTemplate, fit: BodyFit, mask: np.ndarray, depth: np.ndarray, K: np.ndarray, T_w_c: np.ndarray, n: int = 36
 ) -> tuple[float, float] | None:
@@ -640,6 +650,7 @@ def fit_body(
     iters: int = 12,
     search: HeadingSearch | None = None,
     slewing: bool = False,
+    research: HeadingSearch | None = None,
 ) -> BodyFit | None:
     """The centre of the class's body that best explains the mask and its depth, starting at c0
     (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells.
@@ -647,7 +658,9 @@ def fit_body(
     and their costs added to it; the fit goes on from the heading of the lowest mean cost so far.
     ``slewing`` (a parked target): the class's slewing part may point anywhere round its pivot
     (``BodyTemplate.fanned``), and while searching, its direction turns the heading round when it
-    points behind (``slew_direction``)."""
+    points behind (``slew_direction``). ``research`` (with one heading in ``yaws``): a second
+    search screened in the same view, from the same start, while the fit keeps that heading (a
+    settled heading checked again on larger views)."""
     if slewing:
         tpl = tpl.fanned()
     scene = _Scene(mask, depth, K, T_w_c, tpl.radius_m, tpl.voxel_m * CELL_VOXELS)
@@ -655,9 +668,7 @@ def fit_body(
     if not scene.ok or not len(tpl.points):
         return None
     if search is not None:
-        idx = search.take()
-        screened = [_fit_at(scene, tpl, c0, search.yaws[i], SCREEN_ITERATIONS) for i in idx]
-        search.add(idx, np.array([f.cost for f in screened]))
+        _screen(scene, tpl, c0, search)
         fit = _fit_at(scene, tpl, c0, search.best, iters)
         front = slew_direction(tpl, fit, mask, depth, K, T_w_c) if slewing and SLEW_VOTE else None
         if front is not None:
@@ -669,7 +680,10 @@ def fit_body(
                 fit = _fit_at(scene, tpl, c, yaw, iters)
         return fit
     if len(yaws) == 1:
-        return _fit_at(scene, tpl, c0, yaws[0], iters)
+        fit = _fit_at(scene, tpl, c0, yaws[0], iters)
+        if research is not None:
+            _screen(scene, tpl, c0, research)
+        return fit
     # a few iterations per heading pick one; that fit then runs to the end
     screened = [_fit_at(scene, tpl, c0, yaw, SCREEN_ITERATIONS) for yaw in yaws]
     best = screened[int(np.argmin([f.cost for f in screened]))]

@@ -44,6 +44,7 @@ class Track:
     yaw: float | None = None  # heading (rad, world) the body fit uses
     heading: object | None = None  # bodies.HeadingSearch while the heading is being searched
     flip: list = field(default_factory=list)  # (the heading's fit cost, the half turn's) per view
+    research: object | None = None  # bodies.HeadingSearch run again on a grown mask, while it runs
 
     @property
     def class_id(self) -> int:

@@ -195,6 +195,11 @@ class SlamConfig:
     # fit used (as now), convoy seed 10 0.659 -> 0.397 m too (all 16: median 0.725, mean 1.026 m)
     tank_front_votes: bool = True
     tank_front_cos: float = 0.5
+    # a parked target's settled heading is searched again (bodies.HeadingSearch, screened alongside
+    # the fit that keeps the heading) once its mask has this many times the pixels it had when the
+    # heading settled, and the new search's best replaces it. 0 = never
+    research_growth: float = 1.5
+    research_growth_tank: float = 2.5
     # the targets' constant-velocity filters (objects.CVFilter): the white acceleration's sigma
     # (m/s^2) and the sigma of a new track's velocity (m/s, started at zero). Session 12, target
     # RMSE median / mean over the 16 evaluation and the 8 held-out sequences (GT priors, gyro bias
@@ -405,6 +410,8 @@ class SlamConfig:
             "flip_views",
             "flip_margin",
             "tank_front_cos",
+            "research_growth",
+            "research_growth_tank",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
@@ -525,6 +532,7 @@ class DynamicSLAM:
         self.body_fits = 0  # target measurements placed by the body fit
         self.gated = 0  # position measurements refused by the innovation gate
         self.flips = 0  # settled headings turned half round by the views since (flip_views)
+        self.researched = 0  # settled headings a search on a grown mask changed (research_growth)
         self._t_s = 0.0  # this frame's time since the first (s)
         self._body_ms = 0.0
         self._prev: dict | None = None
@@ -1176,15 +1184,17 @@ class DynamicSLAM:
         template, too small a mask, or a fit that wandered off). The heading: a moving target's
         velocity (vehicles and aircraft alike head where they go; a target that stops keeps it);
         for one never seen moving, ``body_yaws`` headings screened over its first frames
-        (bodies.HeadingSearch), then the best of them. ``static``: the target's last moving tests
-        said it stands still (a parked tank's turret may then slew)."""
+        (bodies.HeadingSearch), then the best of them, searched again alongside once the mask has
+        grown (``research_growth``). ``static``: the target's last moving tests said it stands
+        still (a parked tank's turret may then slew)."""
         tpl = self.templates.get(track.class_id)
         if tpl is None:
             return None
-        search = None
+        search = research = None
+        px = int(mask.sum())
         if vel is not None and np.hypot(vel[0], vel[1]) >= 1.0:
             track.yaw = float(np.arctan2(vel[1], vel[0]))
-            track.heading = None  # it drives: it heads where it goes, and its turret is fixed
+            track.heading = track.research = None  # it drives: it heads where it goes, and its turret is fixed
         elif track.yaw is None:
             if track.heading is None:
                 track.heading = HeadingSearch(self.cfg.body_yaws)
@@ -1192,6 +1202,15 @@ class DynamicSLAM:
                 track.yaw = track.heading.best
             else:
                 search = track.heading
+                search.px = max(search.px, px)
+        elif track.heading is not None:
+            # a settled heading is searched again, alongside, once the mask has grown enough
+            growth = self.cfg.research_growth_tank if track.class_id in SLEWING_CLASSES else self.cfg.research_growth
+            if growth > 0 and track.research is None and px >= growth * track.heading.px:
+                track.research = HeadingSearch(self.cfg.body_yaws, start=track.yaw)  # the heading is one
+            research = track.research
+            if research is not None:
+                research.px = max(research.px, px)
         # start where the track's filter expects the target (smoother than this frame's centroid)
         start = c
         if track.filter is not None and track.hits >= self.cfg.min_hits:
@@ -1206,7 +1225,16 @@ class DynamicSLAM:
             (track.yaw,) if search is None else (),
             search=search,
             slewing=static and track.heading is not None,  # parked, never seen moving: a turret slews
+            research=research,
         )
+        if research is not None and research.coarse == 0:  # the heading itself won: it stays
+            track.heading.px, track.research = research.px, None
+        elif research is not None and research.done:
+            research.front = track.heading.front.copy()  # a tank's gun votes so far
+            track.yaw = research.best
+            track.flip = []
+            track.heading, track.research = research, None
+            self.researched += 1
         if (
             fit is not None
             and self.cfg.flip_views > 0
@@ -1333,6 +1361,7 @@ class DynamicSLAM:
             "target_body_fits": self.body_fits,
             "target_measurements_gated": self.gated,
             "target_headings_turned": self.flips,
+            "target_headings_searched_again": self.researched,
             "timing": {"slam_fps": result["fps"], "seconds": result["seconds"], "per_stage_ms": timing},
             **extra,
         }

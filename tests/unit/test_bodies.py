@@ -376,7 +376,8 @@ def test_a_settled_heading_turns_round_when_the_views_say_so(turned):
 
     yaw = 0.6
     meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
-    slam = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", body_templates="", flip_views=4))
+    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", flip_views=4, research_growth=0)
+    slam = DynamicSLAM(meta, cfg)
     slam.templates = {8: _cab_template()}
     tr = Track(1)
     tr.votes[8] = 5
@@ -404,7 +405,9 @@ def test_a_parked_tanks_settled_heading_turns_round_when_its_gun_points_behind(t
 
     yaw, gun_rel = 0.6, 0.9  # the gun well out to the side of the front
     meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
-    slam = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", body_templates="", tank_front_votes=True))
+    slam = DynamicSLAM(
+        meta, SlamConfig(imu="off", class_offsets="", body_templates="", tank_front_votes=True, research_growth=0)
+    )
     slam.templates = {TANK: _tank_template()}
     tr = Track(1)
     tr.votes[TANK] = 5
@@ -416,3 +419,39 @@ def test_a_parked_tanks_settled_heading_turns_round_when_its_gun_points_behind(t
         slam._body(tr, mask, depth, START, None, static=True)
     assert abs(np.angle(np.exp(1j * (tr.yaw - yaw)))) < 1e-6, np.degrees(tr.yaw)
     assert slam.flips == (1 if turned else 0)
+
+
+@pytest.mark.parametrize("grown", [True, False])
+def test_a_settled_heading_is_searched_again_once_the_mask_has_grown(grown):
+    """A parked target whose heading search settled a quarter turn off on small masks is searched
+    again, alongside the fit that keeps the heading, once its mask has research_growth times the
+    pixels the first search saw; the new search's best replaces it. While the mask has not grown
+    that much, the heading stays."""
+    from types import SimpleNamespace
+
+    from perception.slam.objects import Track
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    yaw = 0.6
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", flip_views=0, research_growth=1.5)
+    slam = DynamicSLAM(meta, cfg)
+    slam.templates = {8: _cab_template()}
+    tr = Track(1)
+    tr.votes[8] = 5
+    tr.heading = HeadingSearch(12)  # searched: it was never seen moving
+    tr.yaw = yaw + np.pi / 2
+    T = _camera(pos=(0.0, 0.0, 2.0))
+    px = int(_cab_view(T, yaw)[0].sum())
+    tr.heading.px = px // 2 if grown else px  # the masks the first search screened
+    for k in range(12):
+        T = _camera(pos=(0.0, -0.3 * k, 2.0))  # the agent drives by
+        slam.X = [T]
+        mask, depth = _cab_view(T, yaw)
+        assert slam._body(tr, mask, depth, START, None, static=True) is not None
+    if grown:
+        # within the fine screening's step (7.5 deg): the cell grid quantises the costs
+        assert abs(np.angle(np.exp(1j * (tr.yaw - yaw)))) < np.radians(10), np.degrees(tr.yaw - yaw)
+        assert slam.researched == 1 and tr.research is None
+    else:
+        assert tr.yaw == yaw + np.pi / 2 and slam.researched == 0 and tr.research is None
