@@ -195,9 +195,21 @@ class SlamConfig:
     # fit used (as now), convoy seed 10 0.659 -> 0.397 m too (all 16: median 0.725, mean 1.026 m)
     tank_front_votes: bool = True
     tank_front_cos: float = 0.5
-    # a parked target's settled heading is searched again (bodies.HeadingSearch, screened alongside
-    # the fit that keeps the heading) once its mask has this many times the pixels it had when the
-    # heading settled, and the new search's best replaces it. 0 = never
+    # a parked target's settled heading is searched again (bodies.HeadingSearch, its candidates
+    # starting at the heading, screened alongside the fit that keeps it) once its mask has this
+    # many times the pixels of the largest the search screened; when the heading itself wins the
+    # coarse round it stays, otherwise the new search's best replaces it. The search settles from
+    # the first ~10 frames, often of a small far mask (air-threat seed 11's hovering helicopter:
+    # 200 pixels at 140 m, settled 67 deg off, its along-ray error +2.6 m). research_growth_tank
+    # for the tank, whose hull's heading its silhouette tells poorly (bodies.HeadingSearch). 0 =
+    # never. Session 19, GT priors, the 24 sequences (`python -m eval.sweep --set ...`), target
+    # RMSE median / mean 0.472 / 0.783 -> 0.471 / 0.721 m (better on 12: default seed 10's tank
+    # 0.879 -> 0.547, urban seed 12's half-hidden truck 1.556 -> 0.733, urban seed 3 1.057 ->
+    # 0.939, air-threat seed 11 1.726 -> 1.629; worse on 3: urban seed 10 0.244 -> 0.306; IDF1
+    # median 0.931 -> 0.928). With 1.5 for the tank too: 0.495 / 0.726 m (default seed 10 0.465,
+    # convoy seed 10 0.941 -> 0.758, but convoy seeds 12 / 13 0.422 / 0.405 -> 0.503 / 0.669); with
+    # the tank left out: 0.471 / 0.735 m. Without the coarse-round rule (the new best always
+    # taken; tank at 1.5): 0.495 / 0.726 m as with it, single sequences within 0.017 m
     research_growth: float = 1.5
     research_growth_tank: float = 2.5
     # the targets' constant-velocity filters (objects.CVFilter): the white acceleration's sigma
