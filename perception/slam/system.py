@@ -209,7 +209,9 @@ class SlamConfig:
     # median 0.931 -> 0.928). With 1.5 for the tank too: 0.495 / 0.726 m (default seed 10 0.465,
     # convoy seed 10 0.941 -> 0.758, but convoy seeds 12 / 13 0.422 / 0.405 -> 0.503 / 0.669); with
     # the tank left out: 0.471 / 0.735 m. Without the coarse-round rule (the new best always
-    # taken; tank at 1.5): 0.495 / 0.726 m as with it, single sequences within 0.017 m
+    # taken; tank at 1.5): 0.495 / 0.726 m as with it, single sequences within 0.017 m. Growth
+    # 1.25 / 2.0: 0.471 / 0.731, 0.471 / 0.756 m (urban seed 12 0.903 / 1.397 m); the second
+    # search's rounds (HeadingSearch rounds) 1 / 4 instead of 2: 0.482 / 0.734, 0.472 / 0.764 m
     research_growth: float = 1.5
     research_growth_tank: float = 2.5
     # the targets' constant-velocity filters (objects.CVFilter): the white acceleration's sigma
