@@ -334,6 +334,18 @@ class SlamConfig:
     # frames falls from 0.3-1.1 deg to under 0.1 deg on the six convoy sequences (throwaway
     # script). Hence on by default (`bfm slam --no-gyro-bias`: the prior carries the bias)
     gyro_bias: bool = True
+    # the visual rotation's sigma in the bias filter is the pose's Gauss-Newton one at the pixel
+    # errors' robust scale times this. Measured (session 19, a throwaway script: each frame's
+    # visual rotation against the truth, divided by that sigma, GT priors): the errors are 2.4-4.5
+    # times the sigma (RMS per axis; median |z| 1.7-3.0) on air-threat seeds 2 and 14, convoy,
+    # default and urban seed 10, so with 1 the filter trusted each frame ~10x too much and its
+    # chi-square gate refused most frames once it had converged. The 24 sequences (GT priors,
+    # `--set gyro_bias_rot_scale=S`), S = 1 / 2 / 3 / 5: target RMSE median / mean 0.471 / 0.721,
+    # 0.473 / 0.701, 0.474 / 0.696, 0.477 / 0.686 m (air-threat mean 1.389 / 1.358 / 1.301 / 1.288
+    # m; seed 14 1.406 -> 0.944 m with 3, 0.99 with the true bias given); ATE median 3.9 mm for
+    # all, air-threat's median 33.0 / 42.0 / 43.7 / 48.4 mm (the ground's mean 3.57 / 3.60 / 3.60
+    # / 3.60 mm)
+    gyro_bias_rot_scale: float = 3.0
     # once the IMU is initialised its prediction of the frame's motion guards the visual fit:
     # matches it misses by more than imu_gate_px are left out of PnP (moving points the masks
     # missed), and a visual motion more than imu_max_jump_m from it is refused (0 = off). The
@@ -441,6 +453,7 @@ class SlamConfig:
             "target_speed_sigma_air",
             "unrefined_disparity_sigma_px",
             "flip_max_cost",
+            "gyro_bias_rot_scale",
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -977,7 +990,7 @@ class DynamicSLAM:
         J = fe.pixel_jacobian(self.K, Xc).reshape(-1, 6)
         H = J.T @ J / sig_px**2
         try:
-            cov_rot = np.linalg.inv(H)[3:, 3:]  # camera frame, rad^2
+            cov_rot = np.linalg.inv(H)[3:, 3:] * self.cfg.gyro_bias_rot_scale**2  # camera frame, rad^2
         except np.linalg.LinAlgError:
             return
         R_cb = self.T_cam_body[:3, :3]

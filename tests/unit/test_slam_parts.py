@@ -715,3 +715,47 @@ def test_window_recovers_known_camera_and_object_motion():
         assert rot_angle_deg(H[:3, :3].T @ Hm[:3, :3]) < 0.3
         assert np.linalg.norm((H[:3, :3] @ c + H[:3, 3]) - (Hm[:3, :3] @ c + Hm[:3, 3])) < 0.05
         obj = obj @ Hm[:3, :3].T + Hm[:3, 3]
+
+
+@pytest.mark.parametrize("scale", [1.0, 3.0])
+def test_gyro_bias_filter_is_honest_when_its_rotation_sigma_matches_the_errors(scale):
+    """Loose mode's gyro-bias filter on a camera at rest: a gyro with a constant bias, and each
+    frame's visual rotation off the truth by 3x the sigma the pose's Gauss-Newton information
+    gives (as measured on the generated scenarios, SlamConfig.gyro_bias_rot_scale). With the
+    scale at 3 the filter takes every frame and its covariance covers its error after 60 frames;
+    at 1 it claims too small a sigma, and its chi-square gate refuses frames that are fine."""
+    from types import SimpleNamespace
+
+    from perception.slam.system import DynamicSLAM, SlamConfig
+    from sim.geometry import so3_exp
+
+    rng = np.random.default_rng(11)
+    b_true = np.array([1.5e-3, -1.0e-3, 0.8e-3])  # rad/s, body frame
+    t = np.arange(0, 6.2, 0.005)
+    imu = {"t_ns": np.rint(t * 1e9).astype(np.int64)}
+    imu.update({f"w{c}": b_true[j] + 0 * t for j, c in enumerate("xyz")})
+    imu.update({"ax": 0 * t, "ay": 0 * t, "az": 9.81 + 0 * t})
+    T_body_cam = make_T(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]), [0.2, 0.0, 0.1])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=T_body_cam, raw={})
+    slam = DynamicSLAM(meta, SlamConfig(class_offsets="", body_templates="", gyro_bias_rot_scale=scale), imu=imu)
+    P = np.column_stack([rng.uniform(-40, 40, 60), rng.uniform(-20, 5, 60), rng.uniform(30, 150, 60)])  # a far view
+    uv0 = np.column_stack([K[0, 0] * P[:, 0] / P[:, 2] + K[0, 2], K[1, 1] * P[:, 1] / P[:, 2] + K[1, 2]])
+    sig_px = 0.3
+    J = fe.pixel_jacobian(K, P).reshape(-1, 6)
+    sig_rot = np.sqrt(np.diag(np.linalg.inv(J.T @ J / sig_px**2)[3:, 3:]))  # camera frame, rad
+    slam.t_ns = [int(k * 1e8) for k in range(61)]
+    taken = 0
+    for k in range(1, 61):
+        T_vision = make_T(so3_exp(3.0 * sig_rot * rng.normal(size=3)), np.zeros(3))  # at rest: truth I
+        uv = uv0 + rng.normal(0, sig_px, uv0.shape)
+        before = None if slam.bias is None else np.asarray(slam.bias.gyroscope()).copy()
+        slam._observe_gyro_bias(k, T_vision, P, uv)
+        after = None if slam.bias is None else np.asarray(slam.bias.gyroscope())
+        taken += after is not None and (before is None or not np.array_equal(before, after))
+    err = np.asarray(slam.bias.gyroscope()) - b_true
+    z = err / np.sqrt(np.diag(slam._bias_P))
+    # measured over seeds 11-15: at 3, all 60 taken and |z| <= 1.4; at 1, 50-53 taken, |z| up to 2.8
+    if scale == 3.0:
+        assert taken == 60 and np.abs(z).max() < 3.0, (taken, z)
+    else:
+        assert taken <= 56, (taken, z)

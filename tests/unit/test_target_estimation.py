@@ -447,6 +447,7 @@ def test_target_filter_settings_are_checked():
         "target_speed_sigma_air",
         "unrefined_disparity_sigma_px",
         "flip_max_cost",
+        "gyro_bias_rot_scale",
     ):
         with pytest.raises(ValueError, match=name):
             SlamConfig(**{name: 0.0}).resolved()
