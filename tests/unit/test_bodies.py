@@ -364,25 +364,31 @@ def _cab_view(T, yaw):
     return which >= 0, depth
 
 
-@pytest.mark.parametrize("turned", [True, False])
-def test_a_settled_heading_turns_round_when_the_views_say_so(turned):
-    """A parked target whose heading search settled the wrong way round (a half turn off) is turned
-    round once the later views' fits of the half turn explain its masks better (SlamConfig
-    flip_views); settled the right way, it stays."""
+def _parked_track(class_id, template, yaw, **cfg):
+    """A SLAM with only ``template`` and a track of a parked target whose heading search settled at
+    ``yaw`` (it was never seen moving), for ``DynamicSLAM._body`` frame by frame."""
     from types import SimpleNamespace
 
     from perception.slam.objects import Track
     from perception.slam.system import DynamicSLAM, SlamConfig
 
-    yaw = 0.6
     meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
-    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", flip_views=4, research_growth=0)
-    slam = DynamicSLAM(meta, cfg)
-    slam.templates = {8: _cab_template()}
+    slam = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", body_templates="", **cfg))
+    slam.templates = {class_id: template}
     tr = Track(1)
-    tr.votes[8] = 5
-    tr.heading = HeadingSearch(12)  # searched: it was never seen moving
-    tr.yaw = yaw + np.pi if turned else yaw
+    tr.votes[class_id] = 5
+    tr.heading = HeadingSearch(12)
+    tr.yaw = yaw
+    return slam, tr
+
+
+@pytest.mark.parametrize("turned", [True, False])
+def test_a_settled_heading_turns_round_when_the_views_say_so(turned):
+    """A parked target whose heading search settled the wrong way round (a half turn off) is turned
+    round once the later views' fits of the half turn explain its masks better (SlamConfig
+    flip_views); settled the right way, it stays."""
+    yaw = 0.6
+    slam, tr = _parked_track(8, _cab_template(), yaw + np.pi if turned else yaw, flip_views=4, research_growth=0)
     for k in range(8):
         T = _camera(pos=(0.0, -0.3 * k, 2.0))  # the agent drives by
         slam.X = [T]
@@ -398,21 +404,10 @@ def test_a_parked_tanks_settled_heading_turns_round_when_its_gun_points_behind(t
     way round; its gun then keeps pointing behind in the later views, and the gun's directions
     voted since (SlamConfig.tank_front_votes) turn the heading round. Settled the right way
     round, the same views leave it."""
-    from types import SimpleNamespace
-
-    from perception.slam.objects import Track
-    from perception.slam.system import DynamicSLAM, SlamConfig
-
     yaw, gun_rel = 0.6, 0.9  # the gun well out to the side of the front
-    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
-    slam = DynamicSLAM(
-        meta, SlamConfig(imu="off", class_offsets="", body_templates="", tank_front_votes=True, research_growth=0)
+    slam, tr = _parked_track(
+        TANK, _tank_template(), yaw + np.pi if turned else yaw, tank_front_votes=True, research_growth=0
     )
-    slam.templates = {TANK: _tank_template()}
-    tr = Track(1)
-    tr.votes[TANK] = 5
-    tr.heading = HeadingSearch(12)  # searched: it was never seen moving
-    tr.yaw = yaw + np.pi if turned else yaw
     for k in range(6):
         mask, depth, T = _tank_view(yaw, gun_rel, cam=(0.0, -0.3 * k, 6.0))
         slam.X = [T]
@@ -427,20 +422,8 @@ def test_a_settled_heading_is_searched_again_once_the_mask_has_grown(grown):
     again, alongside the fit that keeps the heading, once its mask has research_growth times the
     pixels the first search saw; the new search's best replaces it. While the mask has not grown
     that much, the heading stays."""
-    from types import SimpleNamespace
-
-    from perception.slam.objects import Track
-    from perception.slam.system import DynamicSLAM, SlamConfig
-
     yaw = 0.6
-    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
-    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", flip_views=0, research_growth=1.5)
-    slam = DynamicSLAM(meta, cfg)
-    slam.templates = {8: _cab_template()}
-    tr = Track(1)
-    tr.votes[8] = 5
-    tr.heading = HeadingSearch(12)  # searched: it was never seen moving
-    tr.yaw = yaw + np.pi / 2
+    slam, tr = _parked_track(8, _cab_template(), yaw + np.pi / 2, flip_views=0, research_growth=1.5)
     T = _camera(pos=(0.0, 0.0, 2.0))
     px = int(_cab_view(T, yaw)[0].sum())
     tr.heading.px = px // 2 if grown else px  # the masks the first search screened
