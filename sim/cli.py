@@ -189,9 +189,10 @@ def cmd_train_flow(a: argparse.Namespace) -> int:
 
 
 def cmd_slam(a: argparse.Namespace) -> int:
+    from eval.sweep import parse_settings
     from perception.slam.system import SlamConfig, run_slam
 
-    cfg = SlamConfig(
+    kw = dict(
         mode=a.mode,
         imu=a.imu,
         use_flow=not a.no_flow,
@@ -214,6 +215,7 @@ def cmd_slam(a: argparse.Namespace) -> int:
         **({"max_target_range_m": a.max_target_range} if a.max_target_range is not None else {}),
         **({"min_detection_score": a.min_score} if a.min_score is not None else {}),
     )
+    cfg = SlamConfig(**{**kw, **parse_settings(a.set)})  # --set has the last word
     r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite, feed=a.feed)
     ms = r["timing"]["per_stage_ms"]
     print(
@@ -424,6 +426,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="detections of the priors below this score make no target and their pixels no static points "
         "(default: SlamConfig.min_detection_score; 0: every detection)",
+    )
+    sl.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any SlamConfig field (perception/slam/system.py), JSON values, after the flags above: "
+        "--set research_growth=2 gyro_bias_rot_scale=1",
     )
     sl.add_argument(
         "--no-subpixel", action="store_true", help="ablation: SGM's own disparities, not the learned sub-pixel table"

@@ -45,6 +45,23 @@ def test_static_baseline_runs_without_priors(seq_dir, tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
 
 
+def test_slam_cli_sets_any_config_field_and_names_a_wrong_one(seq_dir, tmp_path, capsys):
+    """`bfm slam --set KEY=VALUE ...` reaches every SlamConfig field (run.json's config shows
+    it); a field that does not exist or a value the config refuses stops it before anything is
+    written, naming the field."""
+    out = tmp_path / "set"
+    argv = ["slam", "--seq", str(seq_dir), "--out", str(out), "--quiet"]
+    assert main([*argv, "--set", "research_growth=0", "gyro_bias_rot_scale=2.5"]) == 0
+    config = json.loads((out / "run.json").read_text())["config"]
+    assert config["research_growth"] == 0 and config["gyro_bias_rot_scale"] == 2.5
+    bad = tmp_path / "bad"
+    assert main(["slam", "--seq", str(seq_dir), "--out", str(bad), "--set", "reserch_growth=2"]) == 2
+    assert "reserch_growth: not a SlamConfig field" in capsys.readouterr().err
+    assert main(["slam", "--seq", str(seq_dir), "--out", str(bad), "--set", "research_growth=-1"]) == 2
+    assert "research_growth must be >= 0" in capsys.readouterr().err
+    assert not bad.exists()
+
+
 def test_lost_frames_are_reported_and_tracking_recovers(long_seq, tmp_path):
     blind = tmp_path / "blind"
     shutil.copytree(long_seq, blind)
