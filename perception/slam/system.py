@@ -335,8 +335,8 @@ class SlamConfig:
     # script). Hence on by default (`bfm slam --no-gyro-bias`: the prior carries the bias)
     gyro_bias: bool = True
     # the visual rotation's sigma in the bias filter is the pose's Gauss-Newton one at the pixel
-    # errors' robust scale times this. Measured (session 19, a throwaway script: each frame's
-    # visual rotation against the truth, divided by that sigma, GT priors): the errors are 2.4-4.5
+    # errors' robust scale times this. Measured (session 19, `python -m eval.bias_calibration SEQ...`:
+    # each frame's visual rotation against the truth, divided by that sigma, GT priors): the errors are 2.4-4.5
     # times the sigma (RMS per axis; median |z| 1.7-3.0) on air-threat seeds 2 and 14, convoy,
     # default and urban seed 10, so with 1 the filter trusted each frame ~10x too much and its
     # chi-square gate refused most frames once it had converged. The 24 sequences (GT priors,
@@ -968,6 +968,19 @@ class DynamicSLAM:
         guess[:3, :3] = R_cb @ np.asarray(pim.deltaRij().matrix()).T @ R_cb.T
         return guess, (guess, np.diag([0.0] * 3 + [info_rot] * 3))
 
+    def visual_rotation_cov(self, T_vision: np.ndarray, P: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
+        """Covariance (camera frame, rad^2) of the rotation of the visual motion T_vision (P's
+        frame into the camera) from the pose's Gauss-Newton information at the pixel errors'
+        robust scale, before ``gyro_bias_rot_scale`` (eval.bias_calibration measures that scale)."""
+        Xc = P @ T_vision[:3, :3].T + T_vision[:3, 3]
+        e = fe.reprojection_errors(self.K, P, uv, T_vision)
+        sig_px = max(float(np.median(e)) / 1.1774, 0.02)  # per axis, from the norm's median
+        J = fe.pixel_jacobian(self.K, Xc).reshape(-1, 6)
+        try:
+            return np.linalg.inv(J.T @ J / sig_px**2)[3:, 3:]
+        except np.linalg.LinAlgError:
+            return None
+
     def _observe_gyro_bias(self, k: int, T_vision: np.ndarray, P: np.ndarray, uv: np.ndarray) -> None:
         """Loose mode: a Kalman filter on the gyro's bias (constant plus its random walk), each
         frame's visual rotation a measurement of it. With the estimate b_hat in the preintegration,
@@ -984,15 +997,10 @@ class DynamicSLAM:
         if self._bias_P is None:
             self._bias_P = np.eye(3) * noise.get("gyro_bias_init_rad_s", 2e-3) ** 2
         self._bias_P = self._bias_P + np.eye(3) * noise.get("gyro_bias_random_walk_rad_s2_sqrt_hz", 2e-5) ** 2 * dt
-        Xc = P @ T_vision[:3, :3].T + T_vision[:3, 3]
-        e = fe.reprojection_errors(self.K, P, uv, T_vision)
-        sig_px = max(float(np.median(e)) / 1.1774, 0.02)  # per axis, from the norm's median
-        J = fe.pixel_jacobian(self.K, Xc).reshape(-1, 6)
-        H = J.T @ J / sig_px**2
-        try:
-            cov_rot = np.linalg.inv(H)[3:, 3:] * self.cfg.gyro_bias_rot_scale**2  # camera frame, rad^2
-        except np.linalg.LinAlgError:
+        cov_rot = self.visual_rotation_cov(T_vision, P, uv)
+        if cov_rot is None:
             return
+        cov_rot = cov_rot * self.cfg.gyro_bias_rot_scale**2
         R_cb = self.T_cam_body[:3, :3]
         white = noise.get("gyro_noise_density_rad_s_sqrt_hz", 1.7e-4) ** 2 * dt
         R_meas = (R_cb.T @ cov_rot @ R_cb + np.eye(3) * white) / dt**2  # (rad/s)^2

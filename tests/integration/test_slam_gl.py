@@ -45,6 +45,23 @@ def test_static_baseline_runs_without_priors(seq_dir, tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
 
 
+def test_bias_calibration_measures_the_visual_rotations_against_their_sigma(long_seq, tmp_path, capsys):
+    """eval.bias_calibration: every frame the bias filter observed is scored against the truth
+    (its errors are real rotations of a fraction of a mrad, their ratio to the filter's sigma
+    positive and finite); without the loose filter there is nothing to calibrate."""
+    from eval.bias_calibration import main as calibrate
+    from eval.bias_calibration import measure
+
+    r = measure(long_seq)
+    assert r["frames"] >= 20
+    assert all(0 < v < 5 for v in r["error_rms_mrad"]) and all(0 < v < 50 for v in r["z_rms"])
+    with pytest.raises(ValueError, match="loose mode"):
+        measure(long_seq, cfg=SlamConfig(imu="off"))
+    assert calibrate([str(long_seq), "--json", str(tmp_path / "cal.json")]) == 0
+    assert "gyro_bias_rot_scale" in capsys.readouterr().out
+    assert json.loads((tmp_path / "cal.json").read_text())["suggested_scale"] > 0
+
+
 def test_slam_cli_sets_any_config_field_and_names_a_wrong_one(seq_dir, tmp_path, capsys):
     """`bfm slam --set KEY=VALUE ...` reaches every SlamConfig field (run.json's config shows
     it); a field that does not exist or a value the config refuses stops it before anything is
