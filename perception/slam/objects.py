@@ -45,6 +45,7 @@ class Track:
     heading: object | None = None  # bodies.HeadingSearch while the heading is being searched
     flip: list = field(default_factory=list)  # (the heading's fit cost, the half turn's) per view
     research: object | None = None  # bodies.HeadingSearch run again on a grown mask, while it runs
+    rebased: bool = False  # its settled heading changed this frame: the filter forgets its place
 
     @property
     def class_id(self) -> int:
@@ -205,22 +206,36 @@ class CVFilter:
         self.q = accel_sigma**2
         self.t = None
         self.predicted = None  # (F, x, P) of the last prediction, for the smoother
+        self.forget_var = 0.0  # added to the position's prior variance at the next update (forget)
 
-    def predict(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(F, x, P) of the state predicted to time t (s), the filter itself unchanged."""
+    def predict(self, t: float, forget: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(F, x, P) of the state predicted to time t (s), the filter itself unchanged; with
+        ``forget``, a pending ``forget`` loosens the position."""
         dt = max(t - self.t, 1e-6)
         F = np.eye(6)
         F[:3, 3:] = np.eye(3) * dt
         G = np.vstack([np.eye(3) * 0.5 * dt * dt, np.eye(3) * dt])
-        return F, F @ self.x, F @ self.P @ F.T + G @ G.T * self.q
+        P = F @ self.P @ F.T + G @ G.T * self.q
+        if forget and self.forget_var > 0:
+            P[:3, :3] += np.eye(3) * self.forget_var
+        return F, F @ self.x, P
+
+    def forget(self, var: float) -> None:
+        """The position measurements so far were of a wrong model of the target (a parked target's
+        heading turned out wrong, and with it where its body fit put the centre): at the next
+        update the position's prior variance grows by ``var`` (m^2), so the new measurements place
+        it. The smoother is not told: the rows of a target held static are one place, and at the
+        track's end they all take the new one."""
+        self.forget_var = float(var)
 
     def update(self, t: float, z: np.ndarray, sigma: float, moving: bool | None, cov: np.ndarray | None = None) -> None:
         """moving: the moving test's verdict (None = not tested yet: the velocity stays free);
         cov: the measurement's 3x3 covariance (default sigma^2 I)."""
-        self.predicted = None
+        F = None
         if self.t is not None:
-            F, self.x, self.P = self.predict(t)
-            self.predicted = (F, self.x.copy(), self.P.copy())
+            F, self.x, self.P = self.predict(t, forget=False)
+        plain = (F, self.x.copy(), self.P.copy())
+        stops = moving is False and getattr(self, "_was_moving", True)  # its velocity was free until now
         self.t = t
         if moving and not getattr(self, "_was_moving", True):  # it started to move: free the velocity
             self.P[3:, 3:] = np.eye(3) * self.speed_var
@@ -230,6 +245,24 @@ class CVFilter:
             self.P[3:, :] = 0.0
             self.P[:, 3:] = 0.0
             self.P[3:, 3:] = np.eye(3) * 1e-6
+        # the prior this update started from, for the smoother. From one static state to the next
+        # the plain prediction: its velocity's noise and the position's cancel, so the smoother
+        # gives every row of a static stretch the one place of its last state (a landmark). Where
+        # the moving test changed the prediction (velocity dropped or freed), the changed prior:
+        # else a target that stops, or is tested static on its last frame, is pulled back metres
+        # by the velocity it dropped
+        if F is None:
+            self.predicted = None
+        elif moving is False and not stops:
+            self.predicted = plain
+        else:
+            F = F.copy()
+            if moving is False:
+                F[3:, :] = 0.0  # the transition drops the velocity
+            self.predicted = (F, self.x.copy(), self.P.copy())
+        if self.forget_var > 0:
+            self.P[:3, :3] += np.eye(3) * self.forget_var
+            self.forget_var = 0.0
         H = np.hstack([np.eye(3), np.zeros((3, 3))])
         S = H @ self.P @ H.T + (np.eye(3) * sigma**2 if cov is None else cov)
         Kg = self.P @ H.T @ np.linalg.inv(S)

@@ -82,6 +82,9 @@ from sim.geometry import inv_T, make_T, so3_log
 REID_MAX_M = 5.0
 FAR_FALLBACK_INLIERS = 3  # fewer near static points than this many times min_inliers: far ones join
 BODY_MAX_SHIFT_M = 3.0  # a body fit farther than this from the centroid estimate is not trusted
+# a second heading search's turn smaller than this leaves the filter's place (SlamConfig.rebase_var):
+# the old heading's fits were nearly the new one's (30 deg: the search's coarse spacing)
+REBASE_MIN_TURN_DEG = 30.0
 # the filter's noise of a body-fit centre across the viewing ray (m). Per frame the fit errs by
 # ~0.2-0.3 m across the ray, but the errors are correlated over frames; target RMSE (GT priors)
 # for 0.5 / 1.0 m / the isotropic centroid noise: default 0.74 / 0.79 / 0.90 m, convoy 0.56 / 0.56 /
@@ -214,6 +217,19 @@ class SlamConfig:
     # search's rounds (HeadingSearch rounds) 1 / 4 instead of 2: 0.482 / 0.734, 0.472 / 0.764 m
     research_growth: float = 1.5
     research_growth_tank: float = 2.5
+    # when the second search turns a parked target's heading by more than REBASE_MIN_TURN_DEG and
+    # the new heading's fit explains that view better than the old one's, the centres its filter
+    # took were fitted with the wrong body: its position's variance grows by this much (m^2;
+    # CVFilter.forget), so that the new heading's fits place it (and pass the gate), and its held
+    # rows all take the new place at the track's end. 0 = never. Session 20, GT priors, the 24
+    # sequences, target RMSE median / mean 0.496 / 0.692 -> 0.445 / 0.666 m (urban seed 12's truck
+    # 0.705 -> 0.198, default seed 10's tank 0.502 -> 0.329, seed 11 0.404 -> 0.340; worse: default
+    # seed 0 0.284 -> 0.295, default seed 14 0.297 -> 0.322). Without the cost check: 0.500 / 0.715
+    # m (default seed 14's helicopter, turned half round the wrong way, 0.297 -> 1.148); also when
+    # turned round by the views (flip_views): 0.499 / 0.682 m (air-threat seed 2 1.584 -> 1.363,
+    # default seed 10 0.499, urban seed 11 0.507 -> 0.793); on every heading change, the tank's
+    # gun votes too, without the check: 0.783 / 0.804 m
+    rebase_var: float = 25.0
     # the targets' constant-velocity filters (objects.CVFilter): the white acceleration's sigma
     # (m/s^2) and the sigma of a new track's velocity (m/s, started at zero). Session 12, target
     # RMSE median / mean over the 16 evaluation and the 8 held-out sequences (GT priors, gyro bias
@@ -438,6 +454,7 @@ class SlamConfig:
             "tank_front_cos",
             "research_growth",
             "research_growth_tank",
+            "rebase_var",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
@@ -560,6 +577,7 @@ class DynamicSLAM:
         self.gated = 0  # position measurements refused by the innovation gate
         self.flips = 0  # settled headings turned half round by the views since (flip_views)
         self.researched = 0  # settled headings a search on a grown mask changed (research_growth)
+        self.rebased = 0  # of those, the ones whose filters forgot their places (rebase_var)
         self._t_s = 0.0  # this frame's time since the first (s)
         self._body_ms = 0.0
         self._prev: dict | None = None
@@ -1182,6 +1200,10 @@ class DynamicSLAM:
                 cov = body_covariance(ray, self.K[0, 0], self.meta.baseline_m, dsig, n_px)
             elif not cfg.cut_centroids and cut_by_border(masks[tag]):
                 continue
+            if track.rebased and track.filter is not None and cfg.rebase_var > 0:
+                track.filter.forget(cfg.rebase_var)  # before the gate: the new heading's place is let in
+                self.rebased += 1
+            track.rebased = False
             if cfg.target_gate > 0 and track.hits >= cfg.min_hits and track.filter is not None:
                 _, xp, Pp = track.filter.predict(t_s)
                 S = Pp[:3, :3] + (np.eye(3) * sigma**2 if cov is None else cov)
@@ -1266,10 +1288,19 @@ class DynamicSLAM:
             track.heading.px, track.research = research.px, None
         elif research is not None and research.done:
             research.front = track.heading.front.copy()  # a tank's gun votes so far
+            turn = abs(np.angle(np.exp(1j * (research.best - track.yaw))))
             track.yaw = research.best
             track.flip = []
             track.heading, track.research = research, None
             self.researched += 1
+            if self.cfg.rebase_var > 0 and turn > np.radians(REBASE_MIN_TURN_DEG) and fit is not None:
+                # this view's centre with the new heading; if that explains the view better than the
+                # old heading's fit, the filter forgets the old heading's centres (_objects)
+                slewing = static and track.heading is not None
+                turned = fit_body(tpl, mask, depth, self.K, self.X[-1], start, (track.yaw,), slewing=slewing)
+                if turned is not None and turned.cost < fit.cost:
+                    track.rebased = True
+                    fit = turned
         if (
             fit is not None
             and self.cfg.flip_views > 0
@@ -1305,6 +1336,8 @@ class DynamicSLAM:
                 if fv @ ahead < -self.cfg.tank_front_cos * np.linalg.norm(fv):  # the gun points behind
                     track.yaw = float((track.yaw + np.pi) % (2 * np.pi))
                     self.flips += 1
+                    turned = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (track.yaw,), slewing=True)
+                    fit = turned if turned is not None else fit  # this view's centre with the turned hull
         # the centroid of a target cut by the image border is metres off: there the fit is
         # checked against its start (the track's prediction) instead
         cut = cut_by_border(mask)
@@ -1397,6 +1430,7 @@ class DynamicSLAM:
             "target_measurements_gated": self.gated,
             "target_headings_turned": self.flips,
             "target_headings_searched_again": self.researched,
+            "target_places_forgotten": self.rebased,
             "timing": {"slam_fps": result["fps"], "seconds": result["seconds"], "per_stage_ms": timing},
             **extra,
         }

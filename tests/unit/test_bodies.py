@@ -427,14 +427,22 @@ def test_a_settled_heading_is_searched_again_once_the_mask_has_grown(grown):
     T = _camera(pos=(0.0, 0.0, 2.0))
     px = int(_cab_view(T, yaw)[0].sum())
     tr.heading.px = px // 2 if grown else px  # the masks the first search screened
+    errors, rebased = [], []
     for k in range(12):
         T = _camera(pos=(0.0, -0.3 * k, 2.0))  # the agent drives by
         slam.X = [T]
         mask, depth = _cab_view(T, yaw)
-        assert slam._body(tr, mask, depth, START, None, static=True) is not None
+        c = slam._body(tr, mask, depth, START, None, static=True)
+        assert c is not None
+        errors.append(np.linalg.norm(c - CENTRE))
+        rebased.append(tr.rebased)
+        tr.rebased = False  # as _objects does once it has told the filter
     if grown:
         # within the fine screening's step (7.5 deg): the cell grid quantises the costs
         assert abs(np.angle(np.exp(1j * (tr.yaw - yaw)))) < np.radians(10), np.degrees(tr.yaw - yaw)
         assert slam.researched == 1 and tr.research is None
+        # the frame the heading turned gives the new heading's centre and tells the filter to forget
+        k = rebased.index(True)
+        assert sum(rebased) == 1 and errors[k] < 0.5 * np.mean(errors[:k]), np.round(errors, 2)
     else:
-        assert tr.yaw == yaw + np.pi / 2 and slam.researched == 0 and tr.research is None
+        assert tr.yaw == yaw + np.pi / 2 and slam.researched == 0 and tr.research is None and not any(rebased)

@@ -123,6 +123,59 @@ def test_a_static_track_is_held_and_smoothed_over_its_whole_length():
     assert [r for r, _ in back] == list(range(8)) and len(sm3.hist[4]) == 3
 
 
+def test_a_target_that_stops_is_not_pulled_back_by_its_dropped_velocity():
+    """A moving target tested static on its last frames has its velocity zeroed by the filter:
+    the smoother must undo that same prior, not the plain prediction (with which the dropped
+    8 m/s pulled the smoothed track metres back along its path)."""
+    rng = np.random.default_rng(11)
+    n, sigma, dt = 30, 0.5, 0.1
+    t = np.arange(n) * dt
+    v = np.array([8.0, -3.0, 0.0])
+    stop = n - 3  # it stops here and stands for the last frames
+    truth = np.array([20.0, 5.0, 1.0]) + np.minimum(t, t[stop])[:, None] * v
+    z = truth + rng.normal(scale=sigma, size=truth.shape)
+    f, sm, out, filtered = CVFilter(z[0], sigma), LagSmoother(15), {}, []
+    for k in range(n):
+        f.update(t[k], z[k], sigma, k < stop)
+        filtered.append(f.x[:3].copy())
+        out.update(sm.add(5, k, f, hold=600 if k >= stop else 0))
+    out.update(sm.flush())
+    smoothed = np.array([out[k][:3] for k in range(n)])
+    err_s = np.linalg.norm(smoothed - truth, axis=1)
+    err_f = np.linalg.norm(np.array(filtered) - truth, axis=1)
+    assert err_s.max() < 4 * sigma, err_s.round(2)
+    assert np.sqrt(np.mean(err_s**2)) < np.sqrt(np.mean(err_f**2))
+
+
+def test_a_forgotten_place_is_replaced_on_every_held_row():
+    """A parked target fitted with a wrong heading sits 1.8 m off; once the heading is corrected
+    the filter forgets its place (``forget``): the new fits place it, the prediction the gate
+    sees is loose at once, and at the track's end every held row takes the new place."""
+    rng = np.random.default_rng(5)
+    n, change, sigma = 30, 20, 0.3
+    t = np.arange(n) * 0.1
+    truth = np.array([25.0, 4.0, 1.0])
+    z = truth + rng.normal(scale=sigma, size=(n, 3))
+    z[:change, 0] += 1.8  # the wrong heading's fits
+
+    def run(forget):
+        f, sm, out = CVFilter(z[0], sigma), LagSmoother(5), {}
+        for k in range(n):
+            if forget and k == change:
+                tight = f.predict(t[k])[2][0, 0]
+                f.forget(25.0)
+                assert f.predict(t[k])[2][0, 0] > tight + 24.0  # the gate lets the new place in
+            f.update(t[k], z[k], sigma, False)
+            out.update(sm.add(1, k, f, hold=600))
+        out.update(sm.flush())
+        return np.array([out[k][:3] for k in range(n)])
+
+    kept, forgot = run(False), run(True)
+    assert np.linalg.norm(kept - truth, axis=1).min() > 1.0  # the mean of all: over a metre off
+    np.testing.assert_allclose(forgot, np.broadcast_to(forgot[-1], (n, 3)), atol=1e-3)  # one place
+    assert np.linalg.norm(forgot[-1] - truth) < 3 * sigma * np.sqrt(3 / (n - change))
+
+
 def test_smoother_turns_with_the_world():
     rng = np.random.default_rng(5)
     t, _, z = _track(rng, n=12)
@@ -262,7 +315,7 @@ def test_only_confirmed_tracks_reach_the_map_and_the_online_estimate(tmp_path):
 def test_negative_target_settings_are_refused_with_the_setting_named():
     import pytest
 
-    for name in ("target_lag", "reid_frames", "min_hits"):
+    for name in ("target_lag", "reid_frames", "min_hits", "rebase_var"):
         with pytest.raises(ValueError, match=name):
             SlamConfig(**{name: -1}).resolved()
     for name, bad in (("target_gate", -1.0), ("body_yaws", 0)):
