@@ -45,7 +45,7 @@ class Track:
     heading: object | None = None  # bodies.HeadingSearch while the heading is being searched
     flip: list = field(default_factory=list)  # (the heading's fit cost, the half turn's) per view
     research: object | None = None  # bodies.HeadingSearch run again on a grown mask, while it runs
-    rebased: bool = False  # its settled heading changed this frame: the filter forgets its place
+    rebased: bool = False  # the second search turned its heading this frame: its filter is to forget its place
 
     @property
     def class_id(self) -> int:
@@ -234,8 +234,8 @@ class CVFilter:
         F = None
         if self.t is not None:
             F, self.x, self.P = self.predict(t, forget=False)
-        plain = (F, self.x.copy(), self.P.copy())
         stops = moving is False and getattr(self, "_was_moving", True)  # its velocity was free until now
+        plain = (F, self.x.copy(), self.P.copy()) if F is not None and moving is False and not stops else None
         self.t = t
         if moving and not getattr(self, "_was_moving", True):  # it started to move: free the velocity
             self.P[3:, 3:] = np.eye(3) * self.speed_var
@@ -251,13 +251,11 @@ class CVFilter:
         # the moving test changed the prediction (velocity dropped or freed), the changed prior:
         # else a target that stops, or is tested static on its last frame, is pulled back metres
         # by the velocity it dropped
-        if F is None:
-            self.predicted = None
-        elif moving is False and not stops:
+        if F is None or plain is not None:
             self.predicted = plain
         else:
-            F = F.copy()
             if moving is False:
+                F = F.copy()
                 F[3:, :] = 0.0  # the transition drops the velocity
             self.predicted = (F, self.x.copy(), self.P.copy())
         if self.forget_var > 0:

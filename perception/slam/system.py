@@ -1200,7 +1200,7 @@ class DynamicSLAM:
                 cov = body_covariance(ray, self.K[0, 0], self.meta.baseline_m, dsig, n_px)
             elif not cfg.cut_centroids and cut_by_border(masks[tag]):
                 continue
-            if track.rebased and track.filter is not None and cfg.rebase_var > 0:
+            if track.rebased and track.filter is not None:  # (set only with rebase_var > 0)
                 track.filter.forget(cfg.rebase_var)  # before the gate: the new heading's place is let in
                 self.rebased += 1
             track.rebased = False
