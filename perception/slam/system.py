@@ -228,7 +228,8 @@ class SlamConfig:
     # m (default seed 14's helicopter, turned half round the wrong way, 0.297 -> 1.148); also when
     # turned round by the views (flip_views): 0.499 / 0.682 m (air-threat seed 2 1.584 -> 1.363,
     # default seed 10 0.499, urban seed 11 0.507 -> 0.793); on every heading change, the tank's
-    # gun votes too, without the check: 0.783 / 0.804 m
+    # gun votes too, without the check: 0.783 / 0.804 m; 1 instead of 25: 0.445 / 0.668 m (urban
+    # seed 12 0.278)
     rebase_var: float = 25.0
     # the targets' constant-velocity filters (objects.CVFilter): the white acceleration's sigma
     # (m/s^2) and the sigma of a new track's velocity (m/s, started at zero). Session 12, target
