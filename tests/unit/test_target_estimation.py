@@ -143,7 +143,7 @@ def test_a_target_that_stops_is_not_pulled_back_by_its_dropped_velocity():
     smoothed = np.array([out[k][:3] for k in range(n)])
     err_s = np.linalg.norm(smoothed - truth, axis=1)
     err_f = np.linalg.norm(np.array(filtered) - truth, axis=1)
-    assert err_s.max() < 4 * sigma, err_s.round(2)
+    assert err_s.max() < 2 * sigma, err_s.round(2)  # 2.24 m with the plain prediction
     assert np.sqrt(np.mean(err_s**2)) < np.sqrt(np.mean(err_f**2))
 
 
