@@ -200,10 +200,6 @@ def cmd_slam(a: argparse.Namespace) -> int:
         backend=a.backend,
         object_motion=a.object_motion,
         object_stereo=not a.no_object_stereo,
-        target_lag=a.target_lag,
-        reid_frames=a.reid_frames,
-        min_target_px=a.min_target_px,
-        mask_margin_px=a.mask_margin,
         stereo_subpixel=not a.no_subpixel,
         klt_refine=not a.no_klt,
         klt_warp=not a.no_klt_warp,
@@ -214,6 +210,17 @@ def cmd_slam(a: argparse.Namespace) -> int:
         **({"far_depth_m": a.far_depth} if a.far_depth is not None else {}),
         **({"max_target_range_m": a.max_target_range} if a.max_target_range is not None else {}),
         **({"min_detection_score": a.min_score} if a.min_score is not None else {}),
+        # not given: SlamConfig's own default (one place says it)
+        **{
+            field: value
+            for field, value in (
+                ("target_lag", a.target_lag),
+                ("reid_frames", a.reid_frames),
+                ("min_target_px", a.min_target_px),
+                ("mask_margin_px", a.mask_margin),
+            )
+            if value is not None
+        },
     )
     cfg = SlamConfig(**{**kw, **parse_settings(a.set)})  # --set has the last word
     r = run_slam(a.seq, a.out, a.priors, cfg, progress=not a.quiet, overwrite=a.overwrite, feed=a.feed)
@@ -396,18 +403,10 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument(
         "--no-body-fit", action="store_true", help="ablation: targets' centres from the visible points, no body model"
     )
-    sl.add_argument(
-        "--target-lag", type=int, default=15, metavar="N", help="frames the map's target states are smoothed (0 = off)"
-    )
-    sl.add_argument(
-        "--reid-frames", type=int, default=30, metavar="N", help="how long a lost target's track may be taken up again"
-    )
-    sl.add_argument(
-        "--min-target-px", type=int, default=30, metavar="N", help="smallest mask that gives a target a position"
-    )
-    sl.add_argument(
-        "--mask-margin", type=int, default=4, metavar="PX", help="keypoints this near a mask are not background"
-    )
+    sl.add_argument("--target-lag", type=int, metavar="N", help="frames the map's target states are smoothed (0 = off)")
+    sl.add_argument("--reid-frames", type=int, metavar="N", help="how long a lost target's track may be taken up again")
+    sl.add_argument("--min-target-px", type=int, metavar="N", help="smallest mask that gives a target a position")
+    sl.add_argument("--mask-margin", type=int, metavar="PX", help="keypoints this near a mask are not background")
     sl.add_argument(
         "--far-depth",
         type=float,

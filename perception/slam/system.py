@@ -150,8 +150,13 @@ class SlamConfig:
     # instead of SGM's per-pixel depth: median depth error inside GT masks on convoy 2.06 -> 0.41 m
     object_stereo: bool = True
     # the global map's target states are smoothed backwards over this many later frames (fixed-lag
-    # RTS, perception/slam/objects.py LagSmoother); 0 = the causal filter's states, as online
-    target_lag: int = 15
+    # RTS, perception/slam/objects.py LagSmoother); 0 = the causal filter's states, as online.
+    # Session 20, once the smoother undid the prior each update used (`python -m eval.sweep --set
+    # target_lag=N`), 15 -> 30 / 60: GT priors, the 24 sequences, target RMSE median / mean 0.445 /
+    # 0.666 -> 0.451 / 0.650, 0.459 / 0.651 m (30: better on 17, worse on 6, convoy seed 11 0.455 ->
+    # 0.479 the most); learned priors, the 16, 0.793 / 0.974 -> 0.787 / 0.970 m (session 12, before
+    # that fix, 40 had been worse than 15). The map's rows are final this many frames later
+    target_lag: int = 30
     # a target tested static is a landmark of the map: its states are held (up to this many) and
     # smoothed over the whole track when it ends or moves, so every row takes the estimate of all
     # its measurements, not just of the target_lag frames after it. The online estimate stays the
