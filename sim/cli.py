@@ -207,13 +207,13 @@ def cmd_slam(a: argparse.Namespace) -> int:
         inlier_sigmas=0.0 if a.no_robust_inliers else SlamConfig.inlier_sigmas,
         gyro_bias=not a.no_gyro_bias,
         **({"body_templates": ""} if a.no_body_fit else {}),
-        **({"far_depth_m": a.far_depth} if a.far_depth is not None else {}),
-        **({"max_target_range_m": a.max_target_range} if a.max_target_range is not None else {}),
-        **({"min_detection_score": a.min_score} if a.min_score is not None else {}),
         # not given: SlamConfig's own default (one place says it)
         **{
             field: value
             for field, value in (
+                ("far_depth_m", a.far_depth),
+                ("max_target_range_m", a.max_target_range),
+                ("min_detection_score", a.min_score),
                 ("target_lag", a.target_lag),
                 ("reid_frames", a.reid_frames),
                 ("min_target_px", a.min_target_px),
