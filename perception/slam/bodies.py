@@ -316,6 +316,7 @@ class BodyFit:
     yaw: float  # rad, world
     cost: float  # silhouette mismatch per mask cell + depth residual (m): lower is better
     iterations: int
+    touched: bool = True  # the body's image covered some of the mask (False: it never reached it)
 
 
 class HeadingSearch:
@@ -513,7 +514,7 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
     S = tpl.swept @ Rz.T if tpl.swept is not None and len(tpl.swept) else None
     c = np.asarray(c0, float).copy()
     m_per_cell = scene.g * scene.zmed / K[0, 0]
-    cost, done = np.inf, 0
+    cost, done, touched = np.inf, 0, False
     swept, c_swept = None, None
     last, damp = None, 1.0
     # in the camera frame Q + c is Q R + (c - t) R: the body's points turn once per heading, and
@@ -537,6 +538,7 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
             )  # re-drawn per cell moved
         E = C if S is None else C | swept
         uncovered = M & ~E
+        touched = bool((M & C).any())
         free = C & ~M & (scene.Db >= 0) & (scene.Db > Z + CARVE_MARGIN_M)
         both = scene.Mz & C
         # silhouette: pull toward uncovered target cells, push out of free space (camera x right, y down)
@@ -581,7 +583,7 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
         last = step
         if damp < 0.1:  # hopping within a cell: this is the minimum
             break
-    return BodyFit(c, float(yaw), float(cost), done)
+    return BodyFit(c, float(yaw), float(cost), done, touched)
 
 
 def _screen(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, search: HeadingSearch) -> None:
@@ -653,9 +655,11 @@ def fit_body(
     research: HeadingSearch | None = None,
 ) -> BodyFit | None:
     """The centre of the class's body that best explains the mask and its depth, starting at c0
-    (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells.
-    With ``search`` (a target whose heading is unknown) some of its headings are screened instead
-    and their costs added to it; the fit goes on from the heading of the lowest mean cost so far.
+    (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells or
+    the fitted body covers none of it (from a start metres off it never reaches the mask, and
+    would give c0 back as if it were a fit). With ``search`` (a target whose heading is unknown)
+    some of its headings are screened instead and their costs added to it; the fit goes on from
+    the heading of the lowest mean cost so far.
     ``slewing`` (a parked target): the class's slewing part may point anywhere round its pivot
     (``BodyTemplate.fanned``), and while searching, its direction turns the heading round when it
     points behind (``slew_direction``). ``research`` (with one heading in ``yaws``): a second
@@ -678,18 +682,18 @@ def fit_body(
                 arm = np.array([tpl.slew.pivot_x, 0.0, 0.0])
                 c = fit.centre + rot_z(fit.yaw) @ arm - rot_z(yaw) @ arm
                 fit = _fit_at(scene, tpl, c, yaw, iters)
-        return fit
+        return fit if fit.touched else None
     if len(yaws) == 1:
         fit = _fit_at(scene, tpl, c0, yaws[0], iters)
         if research is not None:
             _screen(scene, tpl, c0, research)
-        return fit
+        return fit if fit.touched else None
     # a few iterations per heading pick one; that fit then runs to the end
     screened = [_fit_at(scene, tpl, c0, yaw, SCREEN_ITERATIONS) for yaw in yaws]
     best = screened[int(np.argmin([f.cost for f in screened]))]
     fit = _fit_at(scene, tpl, best.centre, best.yaw, max(iters - SCREEN_ITERATIONS, 1))
     fit.iterations += best.iterations
-    return fit
+    return fit if fit.touched else None
 
 
 # --------------------------------------------------------------------------- scoring

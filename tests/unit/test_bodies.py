@@ -96,6 +96,18 @@ def test_fit_recovers_the_centre_with_a_known_heading(yaw):
     assert np.linalg.norm(fit.centre - CENTRE) < 0.8 * CELL_M, fit.centre - CENTRE
 
 
+@pytest.mark.parametrize("off", [(0.0, 12.0, 0.0), (0.0, -12.0, 0.0), (0.0, 0.0, 9.0)])
+def test_a_body_that_never_reaches_the_mask_gives_no_fit(off):
+    # a track whose prediction ran metres off (a velocity gone wrong) starts the fit beside the
+    # target: the body's image then covers none of the mask, nothing pulls it, and the fit must
+    # not hand its start back as a centre (it would confirm the prediction it started from)
+    mask, depth, T = _view(CENTRE, 0.6)
+    far = CENTRE + np.array(off)
+    assert fit_body(_template(), mask, depth, K, T, far, (0.6,)) is None
+    assert fit_body(_template(), mask, depth, K, T, far, heading_yaws(4)) is None
+    assert fit_body(_template(), mask, depth, K, T, START, (0.6,)) is not None
+
+
 def test_fit_finds_the_heading_among_hypotheses():
     yaw = 0.6
     mask, depth, T = _view(CENTRE, yaw)
