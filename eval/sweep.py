@@ -5,7 +5,13 @@ their medians, to compare SlamConfig settings on the same sequences.
 
 ``--set`` takes SlamConfig fields (JSON values: ``--set imu_prior_sigma_deg=0.03 gyro_bias=true``).
 Each sequence's run and its evaluation go to --out/<sequence name>/ (run output + eval.json); a
-sequence already evaluated there is not run again. Writes --out/sweep.json.
+sequence already evaluated there is not run again. Prints each sequence's scores, the target
+RMSE's median and mean per scenario and over all; writes them to --out/sweep.json.
+
+``--priors oracle:target-depth`` (perception.priors.ORACLES) runs the GT priors with the true
+depth inside the targets' masks: the same sweep with and without
+shows how much of the target error the targets' stereo causes (an error budget, never a fair
+comparison).
 """
 
 from __future__ import annotations
@@ -38,6 +44,29 @@ def parse_settings(pairs: list[str]) -> dict:
     return out
 
 
+def summarise(rows: list[dict]) -> dict:
+    """The rows (one per sequence: scenario, ate_rmse_m, target_rmse_m, ...) with their medians
+    and the target RMSE's median and mean per scenario (None where no sequence has a value)."""
+
+    def stats(key, sel):
+        v = [r[key] for r in sel if r[key] is not None]
+        return (float(np.median(v)), float(np.mean(v))) if v else (None, None)
+
+    scenarios = {}
+    for name in dict.fromkeys(r["scenario"] for r in rows):
+        sel = [r for r in rows if r["scenario"] == name]
+        md, mn = stats("target_rmse_m", sel)
+        scenarios[name] = {"sequences": len(sel), "median_target_rmse_m": md, "mean_target_rmse_m": mn}
+    md, mn = stats("target_rmse_m", rows)
+    return {
+        "sequences": rows,
+        "scenarios": scenarios,
+        "median_ate_rmse_m": stats("ate_rmse_m", rows)[0],
+        "median_target_rmse_m": md,
+        "mean_target_rmse_m": mn,
+    }
+
+
 def sweep(seqs: list[str | Path], out: str | Path, priors: str = "gt", settings: dict | None = None) -> dict:
     from eval.evaluate import evaluate
     from perception.slam.system import SlamConfig, run_slam
@@ -56,6 +85,7 @@ def sweep(seqs: list[str | Path], out: str | Path, priors: str = "gt", settings:
         rows.append(
             {
                 "sequence": str(s),
+                "scenario": str(json.loads((Path(s) / "meta.json").read_text())["scenario"].get("name", "")),
                 "ate_rmse_m": e["agent"]["ate_rmse_m"],
                 "target_rmse_m": t["rmse_m"],
                 "idf1": t["idf1"],
@@ -63,17 +93,7 @@ def sweep(seqs: list[str | Path], out: str | Path, priors: str = "gt", settings:
             }
         )
 
-    def med(key):
-        v = [r[key] for r in rows if r[key] is not None]
-        return float(np.median(v)) if v else None
-
-    res = {
-        "priors": priors,
-        "settings": settings or {},
-        "sequences": rows,
-        "median_ate_rmse_m": med("ate_rmse_m"),
-        "median_target_rmse_m": med("target_rmse_m"),
-    }
+    res = {"priors": priors, "settings": settings or {}, **summarise(rows)}
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.json").write_text(json.dumps(res, indent=1) + "\n")
     return res
@@ -98,7 +118,20 @@ def main(argv: list[str] | None = None) -> int:
             f"{Path(row['sequence']).name:18s} ATE {row['ate_rmse_m'] * 1000:7.1f} mm  target "
             + (f"{t:.3f} m" if t is not None else "-")
         )
-    print(f"median ATE {r['median_ate_rmse_m'] * 1000:.1f} mm, median target RMSE {r['median_target_rmse_m']:.3f} m")
+    if len(r["scenarios"]) > 1:
+        for name, sc in r["scenarios"].items():
+            if sc["median_target_rmse_m"] is not None:
+                print(
+                    f"  {name:16s} {sc['sequences']:2d} sequences, target RMSE median "
+                    f"{sc['median_target_rmse_m']:.3f} m, mean {sc['mean_target_rmse_m']:.3f} m"
+                )
+    ate, md, mn = r["median_ate_rmse_m"], r["median_target_rmse_m"], r["mean_target_rmse_m"]
+    print(
+        "median ATE "
+        + (f"{ate * 1000:.1f} mm" if ate is not None else "-")
+        + ", median target RMSE "
+        + (f"{md:.3f} m (mean {mn:.3f} m)" if md is not None else "-")
+    )
     return 0
 
 

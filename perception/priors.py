@@ -28,7 +28,9 @@ DEFAULT_SEG_WEIGHTS = ASSETS / "models" / "seg-cpu-small.pt"
 class FramePriors:
     """Priors of frame i. instance: uint16 (H, W) tags or None; detections: [{"id", "class_id",
     "score", "box_xyxy"}]; flow: float32 (H, W, 2) t -> t+1 or None (last frame); depth_m:
-    float32 (H, W) metres, 0 = unknown, or None."""
+    float32 (H, W) metres, 0 = unknown, or None; target_depth_m: the true depth (metres) that an
+    error-budget oracle (``OraclePriors``) gives the targets' masks instead of their stereo, None
+    in every ordinary run."""
 
     frame: int
     t_ns: int
@@ -36,6 +38,7 @@ class FramePriors:
     detections: list[dict] = field(default_factory=list)
     flow: np.ndarray | None = None
     depth_m: np.ndarray | None = None
+    target_depth_m: np.ndarray | None = None
 
 
 class PriorsSource:
@@ -80,6 +83,32 @@ class GTPriors(PriorsSource):
 
     def get(self, i: int) -> FramePriors:
         return gt_priors_frame(self.seq, i)
+
+
+#: the oracles of ``--priors oracle:NAME``: what each gives SLAM beyond the GT priors
+ORACLES = {
+    "target-depth": "the true depth inside every target's mask (the targets' stereo made perfect)",
+}
+
+
+class OraclePriors(GTPriors):
+    """The GT priors and, for an error budget, the true depth of the targets' masks
+    (``ORACLES``): run with it, SLAM shows how much of its target error the targets' stereo
+    causes. Never a prior of a fair comparison (the issue's rule: depth comes from the stereo
+    pair); the run's run.json names it as its priors (``oracle:NAME``)."""
+
+    def __init__(self, seq: fmt.Sequence, oracle: str):
+        if oracle not in ORACLES:
+            raise ValueError(f"unknown oracle {oracle!r}: use one of {', '.join(f'oracle:{k}' for k in ORACLES)}")
+        if "cam0/depth" not in seq.modalities:
+            raise ValueError(f"oracle:{oracle} needs the sequence's true depth (cam0/depth); {seq.root} has none")
+        super().__init__(seq)
+        self.oracle = oracle
+
+    def get(self, i: int) -> FramePriors:
+        fp = super().get(i)
+        fp.target_depth_m = self.seq.depth_m(i).astype(np.float32)
+        return fp
 
 
 def gt_priors_frame(seq: fmt.Sequence, i: int, min_pixels: int = 1) -> FramePriors:

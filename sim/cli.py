@@ -381,7 +381,13 @@ def build_parser() -> argparse.ArgumentParser:
     sl = sub.add_parser("slam", help="dynamic visual-inertial SLAM over a sequence")
     sl.add_argument("--seq", required=True)
     sl.add_argument("--out", required=True, help="run folder")
-    sl.add_argument("--priors", default="gt", help="gt (GT masks + flow), a priors name, or socket:HOST:PORT")
+    sl.add_argument(
+        "--priors",
+        default="gt",
+        help="gt (GT masks + flow), a priors name, socket:HOST:PORT, or an error-budget oracle: "
+        "oracle:target-depth (the GT priors and the true depth inside the targets' masks: how much of the "
+        "target error their stereo causes; never a fair comparison)",
+    )
     sl.add_argument("--mode", choices=["full", "static"], default="full")
     sl.add_argument(
         "--imu", choices=["loose", "tight", "off"], default="loose", help="IMU coupling (tight: in the window)"

@@ -31,13 +31,13 @@ import sys
 import threading
 import time
 from collections import defaultdict, deque
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from perception.priors import FilePriors, FramePriors, GTPriors, PriorsSource
+from perception.priors import FilePriors, FramePriors, GTPriors, OraclePriors, PriorsSource
 from perception.slam import frontend as fe
 from perception.slam.backend import WindowFrame, WindowSmoother
 from perception.slam.bodies import (
@@ -761,7 +761,7 @@ class DynamicSLAM:
         if pri is None or t <= 0 or all(float(d.get("score", 1.0)) >= t for d in pri.detections):
             return pri
         kept = [d for d in pri.detections if float(d.get("score", 1.0)) >= t]
-        return FramePriors(pri.frame, pri.t_ns, pri.instance, kept, pri.flow, pri.depth_m)
+        return replace(pri, detections=kept)
 
     def _target_stereo(self, f: Prepared, left: np.ndarray, right: np.ndarray, pri: FramePriors | None) -> None:
         """f's instance masks and the depth with the targets' disparity planes."""
@@ -771,7 +771,13 @@ class DynamicSLAM:
         t = self._tic()
         every = {int(d["id"]): f.labels == int(d["id"]) for d in pri.detections}
         f.masks = {i: m for i, m in every.items() if m.any()}
-        if self.cfg.object_stereo:
+        if pri.target_depth_m is not None:  # an error-budget oracle (priors.OraclePriors)
+            f.object_depth = f.depth.copy()
+            for m in f.masks.values():
+                known = m & (pri.target_depth_m > 0)
+                f.object_depth[known] = pri.target_depth_m[known]
+            f.refined = set(f.masks)
+        elif self.cfg.object_stereo:
             fb = self.K[0, 0] * self.meta.baseline_m
             f.object_depth, f.refined = refine_mask_depth(f.depth, left, right, f.masks, fb)
         f.timing["object stereo"] = 1000 * (time.perf_counter() - t)
@@ -1505,6 +1511,8 @@ def open_priors(seq: fmt.Sequence, priors: str | None) -> PriorsSource | None:
         return None
     if priors == "gt":
         return GTPriors(seq)
+    if priors.startswith("oracle:"):
+        return OraclePriors(seq, priors[len("oracle:") :])
     if priors.startswith("socket:"):
         from perception.protocol import SocketPriors
 

@@ -171,6 +171,29 @@ def test_window_with_object_terms_estimates_target_motion(long_seq):
     assert max(speeds) < 2 * float(np.hypot(obj["vx"], obj["vy"]).max()) + 1.0
 
 
+def test_an_oracle_gives_the_targets_masks_their_true_depth_and_names_itself_in_the_run(seq_dir, tmp_path):
+    from perception.priors import OraclePriors
+    from perception.slam.system import DynamicSLAM
+
+    seq = fmt.Sequence(seq_dir)
+    obj = seq.objects()
+    i = int(obj["frame"][np.argmax(obj["pixels"])])  # the frame of the largest target
+    slam = DynamicSLAM(seq.meta, SlamConfig().resolved())
+    truth = seq.depth_m(i)
+    pri = OraclePriors(seq, "target-depth").get(i)
+    f = slam.prepare(seq.rgb(i, 0), seq.rgb(i, 1), pri)
+    inside = (pri.instance > 0) & (truth > 0)
+    assert inside.sum() > 100 and f.refined == set(f.masks)
+    np.testing.assert_allclose(f.object_depth[inside], truth[inside], rtol=1e-6)
+    np.testing.assert_array_equal(f.object_depth[~inside], f.depth[~inside])  # the rest keeps SGM's
+    assert np.abs(f.depth[inside] - truth[inside]).max() > 0.01  # which is not the truth
+    r = run_slam(seq_dir, tmp_path / "o", "oracle:target-depth", SlamConfig(), progress=False)
+    assert r["frames"] == seq.n
+    assert json.loads((tmp_path / "o" / "run.json").read_text())["priors"] == "oracle:target-depth"
+    with pytest.raises(ValueError, match="oracle:target-depth"):
+        run_slam(seq_dir, tmp_path / "x", "oracle:depth", SlamConfig(), progress=False)
+
+
 def test_object_stereo_beats_sgm_inside_gt_masks(seq_dir):
     from perception.stereo.refine import measure
 

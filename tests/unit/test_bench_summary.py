@@ -50,3 +50,24 @@ def test_sweep_settings_are_slam_config_fields_with_json_values():
         parse_settings(["imu_sigma=1"])
     with pytest.raises(ValueError, match="KEY=VALUE"):
         parse_settings(["gyro_bias"])
+
+
+def test_a_sweep_summarises_the_target_rmse_per_scenario():
+    from eval.sweep import summarise
+
+    rows = [
+        {"scenario": "default", "ate_rmse_m": 0.01, "target_rmse_m": 0.3},
+        {"scenario": "air-threat", "ate_rmse_m": 0.03, "target_rmse_m": 1.0},
+        {"scenario": "default", "ate_rmse_m": 0.02, "target_rmse_m": 0.5},
+        {"scenario": "air-threat", "ate_rmse_m": 0.05, "target_rmse_m": 2.0},
+        {"scenario": "air-threat", "ate_rmse_m": 0.04, "target_rmse_m": None},  # no target matched
+        {"scenario": "static", "ate_rmse_m": 0.02, "target_rmse_m": None},
+    ]
+    s = summarise(rows)
+    assert list(s["scenarios"]) == ["default", "air-threat", "static"]  # in the order first seen
+    assert s["scenarios"]["default"] == {"sequences": 2, "median_target_rmse_m": 0.4, "mean_target_rmse_m": 0.4}
+    assert s["scenarios"]["air-threat"]["sequences"] == 3
+    assert s["scenarios"]["air-threat"]["median_target_rmse_m"] == 1.5
+    assert s["scenarios"]["static"]["median_target_rmse_m"] is None
+    assert s["median_target_rmse_m"] == 0.75 and abs(s["mean_target_rmse_m"] - 0.95) < 1e-12
+    assert s["median_ate_rmse_m"] == 0.025
