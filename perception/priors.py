@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from sim import format as fmt
+from sim.geometry import quat_to_rot
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 DEFAULT_SEG_WEIGHTS = ASSETS / "models" / "seg-cpu-small.pt"
@@ -88,26 +89,45 @@ class GTPriors(PriorsSource):
 #: the oracles of ``--priors oracle:NAME``: what each gives SLAM beyond the GT priors
 ORACLES = {
     "target-depth": "the true depth inside every target's mask (the targets' stereo made perfect)",
+    "parked-heading": "the true heading of every target the ground truth has parked or hovering (its "
+    "heading search skipped)",
 }
 
 
 class OraclePriors(GTPriors):
-    """The GT priors and, for an error budget, the true depth of the targets' masks
-    (``ORACLES``): run with it, SLAM shows how much of its target error the targets' stereo
-    causes. Never a prior of a fair comparison (the issue's rule: depth comes from the stereo
-    pair); the run's run.json names it as its priors (``oracle:NAME``)."""
+    """The GT priors and, for an error budget, some of the truth they leave out (``ORACLES``,
+    joined by ``+``: ``oracle:target-depth+parked-heading``): run with it, SLAM shows how much of
+    its target error the targets' stereo, or their heading search, causes. Never a prior of a fair
+    comparison (the issue's rule: depth comes from the stereo pair); the run's run.json names it as
+    its priors (``oracle:NAME``). The headings go in the detections (``oracle_R_cam_obj``: the
+    target's orientation in the camera, so that SLAM turns it into its own world by its own pose)."""
 
     def __init__(self, seq: fmt.Sequence, oracle: str):
-        if oracle not in ORACLES:
-            raise ValueError(f"unknown oracle {oracle!r}: use one of {', '.join(f'oracle:{k}' for k in ORACLES)}")
-        if "cam0/depth" not in seq.modalities:
+        names = oracle.split("+")
+        bad = [n for n in names if n not in ORACLES]
+        if bad or not names:
+            raise ValueError(
+                f"unknown oracle {oracle!r}: use oracle:NAME, NAME one of {', '.join(ORACLES)} (or several joined by +)"
+            )
+        if "target-depth" in names and "cam0/depth" not in seq.modalities:
             raise ValueError(f"oracle:{oracle} needs the sequence's true depth (cam0/depth); {seq.root} has none")
         super().__init__(seq)
-        self.oracle = oracle
+        self.names = set(names)
+        self._obj = seq.objects() if "parked-heading" in self.names else None
 
     def get(self, i: int) -> FramePriors:
         fp = super().get(i)
-        fp.target_depth_m = self.seq.depth_m(i).astype(np.float32)
+        if "target-depth" in self.names:
+            fp.target_depth_m = self.seq.depth_m(i).astype(np.float32)
+        if self._obj is not None:
+            o = self._obj
+            R_cw = self.seq.T_world_cam0[i][:3, :3].T
+            rows = {int(o["instance_id"][k]): k for k in np.flatnonzero(o["frame"] == i)}
+            for d in fp.detections:
+                k = rows.get(int(d["id"]))
+                if k is not None and not o["moving"][k]:
+                    q = np.array([o["qw"][k], o["qx"][k], o["qy"][k], o["qz"][k]])
+                    d["oracle_R_cam_obj"] = (R_cw @ quat_to_rot(q)).tolist()
         return fp
 
 

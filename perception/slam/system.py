@@ -1181,6 +1181,7 @@ class DynamicSLAM:
                     self.object_velocity[tid] = ((H[:3, :3] @ c + H[:3, 3] - c) / dt, 0.5)
         masks = self._masks  # this frame's instance masks (step)
         cls = {int(d["id"]): int(d["class_id"]) for d in pri.detections}
+        oracle_R = {int(d["id"]): np.asarray(d["oracle_R_cam_obj"]) for d in pri.detections if "oracle_R_cam_obj" in d}
         assoc = self.tracker.associate(k, masks, prev["flow"] if prev is not None else None)
         t_s = self._t_s = (self.t_ns[k] - self.t_ns[0]) * 1e-9
         if cfg.reid_frames > 0:
@@ -1204,7 +1205,8 @@ class DynamicSLAM:
             sigma = position_sigma_m(dist, self.K[0, 0], self.meta.baseline_m, disparity_sigma_px=dsig)
             cov = None
             tb = self._tic()
-            fit = self._body(track, masks[tag], depth, c, vel, static=bool(tests) and not any(tests[-3:]))
+            R_co = oracle_R.get(tag)
+            fit = self._body(track, masks[tag], depth, c, vel, bool(tests) and not any(tests[-3:]), R_co)
             self._body_ms += 1000 * (time.perf_counter() - tb)
             if fit is not None:
                 c = fit
@@ -1247,7 +1249,14 @@ class DynamicSLAM:
                 self.rows.f[row] = x
 
     def _body(
-        self, track, mask: np.ndarray, depth: np.ndarray, c: np.ndarray, vel: np.ndarray | None, static: bool = False
+        self,
+        track,
+        mask: np.ndarray,
+        depth: np.ndarray,
+        c: np.ndarray,
+        vel: np.ndarray | None,
+        static: bool = False,
+        oracle_R_cam_obj: np.ndarray | None = None,
     ):
         """The centre of the track's class body fitted to its mask (bodies.py), or None (no
         template, too small a mask, or a fit that wandered off). The heading: a moving target's
@@ -1255,13 +1264,19 @@ class DynamicSLAM:
         for one never seen moving, ``body_yaws`` headings screened over its first frames
         (bodies.HeadingSearch), then the best of them, searched again alongside once the mask has
         grown (``research_growth``). ``static``: the target's last moving tests said it stands
-        still (a parked tank's turret may then slew)."""
+        still (a parked tank's turret may then slew). ``oracle_R_cam_obj``: the true orientation
+        in the camera of a target the ground truth has parked (priors.OraclePriors): its heading
+        is taken from it, in this frame's estimated pose, and never searched."""
         tpl = self.templates.get(track.class_id)
         if tpl is None:
             return None
         search = research = None
         px = int(mask.sum())
-        if vel is not None and np.hypot(vel[0], vel[1]) >= 1.0:
+        if oracle_R_cam_obj is not None:
+            R = self.X[-1][:3, :3] @ oracle_R_cam_obj
+            track.yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+            track.heading = track.research = None
+        elif vel is not None and np.hypot(vel[0], vel[1]) >= 1.0:
             track.yaw = float(np.arctan2(vel[1], vel[0]))
             track.heading = track.research = None  # it drives: it heads where it goes, and its turret is fixed
         elif track.yaw is None:
@@ -1293,7 +1308,8 @@ class DynamicSLAM:
             start,
             (track.yaw,) if search is None else (),
             search=search,
-            slewing=static and track.heading is not None,  # parked, never seen moving: a turret slews
+            # parked, never seen moving: a turret slews
+            slewing=static and (track.heading is not None or oracle_R_cam_obj is not None),
             research=research,
         )
         if research is not None and research.coarse == 0:  # the heading itself won: it stays

@@ -171,17 +171,28 @@ def test_window_with_object_terms_estimates_target_motion(long_seq):
     assert max(speeds) < 2 * float(np.hypot(obj["vx"], obj["vy"]).max()) + 1.0
 
 
-def test_an_oracle_gives_the_targets_masks_their_true_depth_and_names_itself_in_the_run(seq_dir, tmp_path):
+def test_an_oracle_gives_the_targets_their_true_depth_and_parked_heading_and_is_named_in_the_run(seq_dir, tmp_path):
     from perception.priors import OraclePriors
     from perception.slam.system import DynamicSLAM
+    from sim.geometry import quat_to_rot
 
     seq = fmt.Sequence(seq_dir)
     obj = seq.objects()
     i = int(obj["frame"][np.argmax(obj["pixels"])])  # the frame of the largest target
     slam = DynamicSLAM(seq.meta, SlamConfig().resolved())
     truth = seq.depth_m(i)
-    pri = OraclePriors(seq, "target-depth").get(i)
+    pri = OraclePriors(seq, "target-depth+parked-heading").get(i)
     f = slam.prepare(seq.rgb(i, 0), seq.rgb(i, 1), pri)
+    rows = {int(obj["instance_id"][k]): k for k in np.flatnonzero(obj["frame"] == i)}
+    parked = [d for d in pri.detections if not obj["moving"][rows[d["id"]]]]
+    assert parked and len(parked) < len(pri.detections)  # the sequence has both kinds
+    for d in pri.detections:  # a parked target's true orientation, in the camera
+        k = rows[d["id"]]
+        assert ("oracle_R_cam_obj" in d) == (not obj["moving"][k])
+        if "oracle_R_cam_obj" in d:
+            R_wo = seq.T_world_cam0[i][:3, :3] @ np.asarray(d["oracle_R_cam_obj"])
+            q = np.array([obj["qw"][k], obj["qx"][k], obj["qy"][k], obj["qz"][k]])
+            np.testing.assert_allclose(R_wo, quat_to_rot(q), atol=1e-9)
     inside = (pri.instance > 0) & (truth > 0)
     assert inside.sum() > 100 and f.refined == set(f.masks)
     np.testing.assert_allclose(f.object_depth[inside], truth[inside], rtol=1e-6)
@@ -190,7 +201,7 @@ def test_an_oracle_gives_the_targets_masks_their_true_depth_and_names_itself_in_
     r = run_slam(seq_dir, tmp_path / "o", "oracle:target-depth", SlamConfig(), progress=False)
     assert r["frames"] == seq.n
     assert json.loads((tmp_path / "o" / "run.json").read_text())["priors"] == "oracle:target-depth"
-    with pytest.raises(ValueError, match="oracle:target-depth"):
+    with pytest.raises(ValueError, match="one of target-depth, parked-heading"):
         run_slam(seq_dir, tmp_path / "x", "oracle:depth", SlamConfig(), progress=False)
 
 
