@@ -334,6 +334,7 @@ def measure(seq_dir: str, frame_step: int = 3, min_pixels: int = 50, params: Ref
     sgm = SGMStereo(seq.meta.K[0, 0], seq.meta.baseline_m)
     err = {"sgm": [], "refined": []}
     zerr = {"sgm": [], "refined": []}
+    phase = []  # per refined mask: (pixels, the true median disparity, its signed error px)
     refused = 0
     for f in range(0, seq.n, frame_step):
         rows = np.flatnonzero((obj["frame"] == f) & (obj["pixels"] >= min_pixels))
@@ -355,7 +356,9 @@ def measure(seq_dir: str, frame_step: int = 3, min_pixels: int = 50, params: Ref
                 dm = np.median(fb / d[sel])
                 err[name].append(dm - truth)
                 zerr[name].append(fb / dm - fb / truth)
-    out = {"sequence": seq_dir, "masks": len(err["sgm"]), "refused": refused}
+                if name == "refined" and tag in done:
+                    phase.append((int(m.sum()), float(truth), float(dm - truth)))
+    out = {"sequence": seq_dir, "masks": len(err["sgm"]), "refused": refused, "phase": phase}
     for name in err:
         e, ez = np.abs(err[name]), np.abs(zerr[name])
         out[name] = {
@@ -367,20 +370,50 @@ def measure(seq_dir: str, frame_step: int = 3, min_pixels: int = 50, params: Ref
     return out
 
 
+def phase_bias(rows, bins: int = 10, split_px: int = 250) -> list[dict]:
+    """The refined disparity's signed error by the fractional part of the true disparity, for
+    masks under ``split_px`` pixels and the rest: rows (pixels, true disparity px, error px) ->
+    [{"masks": "small"|"large", "frac": (lo, hi), "n", "median_px"}] (bins with no mask left out).
+    An error that follows the fraction (low just above a whole pixel, high just below the next)
+    is pixel locking: estimates pulled toward whole-pixel disparities."""
+    A = np.asarray(rows, float).reshape(-1, 3)
+    frac = A[:, 1] % 1.0
+    out = []
+    for kind, sel in (("small", A[:, 0] < split_px), ("large", A[:, 0] >= split_px)):
+        for b in range(bins):
+            lo, hi = b / bins, (b + 1) / bins
+            t = sel & (frac >= lo) & (frac < hi)
+            if t.any():
+                out.append({"masks": kind, "frac": (lo, hi), "n": int(t.sum()), "median_px": float(np.median(A[t, 2]))})
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m perception.stereo.refine", description=__doc__.split("\n\n")[0])
     ap.add_argument("seq", nargs="+", help="generated sequences with ground truth")
     ap.add_argument("--frame-step", type=int, default=3)
     ap.add_argument("--blur-sigma", type=float, default=RefineParams.blur_sigma_px, help="pre-blur of both images, px")
+    ap.add_argument(
+        "--by-phase",
+        action="store_true",
+        help="also the refined error by the true disparity's fractional part, over all the sequences (pixel locking)",
+    )
     a = ap.parse_args(argv)
+    phase = []
     for s in a.seq:
         r = measure(s, a.frame_step, params=RefineParams(blur_sigma_px=a.blur_sigma))
+        phase += r["phase"]
         print(f"{s}: {r['masks']} masks ({r['refused']} kept SGM)")
         for name in ("sgm", "refined"):
             v = r[name]
             px = f"{v['disparity_median_abs_px']:.3f} px (RMS {v['disparity_rms_px']:.3f})"
             m = f"{v['depth_median_abs_m']:.2f} m (RMS {v['depth_rms_m']:.2f})"
             print(f"  {name:8s} disparity error median {px}, depth error median {m}")
+    if a.by_phase:
+        print("refined disparity error (px, median) by the true disparity's fractional part:")
+        for b in phase_bias(phase):
+            lo, hi = b["frac"]
+            print(f"  {b['masks']:5s} masks  {lo:.1f}-{hi:.1f}  n {b['n']:4d}  {b['median_px']:+.4f}")
     return 0
 
 

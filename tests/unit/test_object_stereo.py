@@ -108,3 +108,21 @@ def test_point_depth_follows_a_ground_like_disparity_slope():
     assert np.median(np.abs(d[1:] - d_true[1:])) < 0.02
     flat = np.array([[215.0, 80.0]])
     np.testing.assert_allclose(refine_point_depth(left, right, flat, np.array([10.0]), depth, fb), [10.0])
+
+
+def test_phase_bias_bins_the_error_by_the_disparitys_fraction_and_mask_size():
+    from perception.stereo.refine import phase_bias
+
+    d = 1.0 + np.arange(400) / 100.0 + 0.005  # true disparities 1.005 ... 4.995 px, 40 per tenth
+    lock = 0.08 * ((d % 1.0) - 0.5)  # pixel locking: low above a whole pixel, high below the next
+    rows = [(100 if i % 2 else 900, di, e) for i, (di, e) in enumerate(zip(d, lock, strict=True))]
+    out = phase_bias(rows)
+    assert [b["masks"] for b in out] == ["small"] * 10 + ["large"] * 10
+    for b in out:
+        lo, _ = b["frac"]
+        assert b["n"] == 20
+        # the small masks have the fractions lo + 0.015, 0.035, ..., 0.095, the large lo + 0.005, ..., 0.085
+        mid = lo + (0.055 if b["masks"] == "small" else 0.045)
+        assert abs(b["median_px"] - 0.08 * (mid - 0.5)) < 1e-9
+    assert phase_bias([(100, 2.25, 0.01)]) == [{"masks": "small", "frac": (0.2, 0.3), "n": 1, "median_px": 0.01}]
+    assert phase_bias([]) == []
