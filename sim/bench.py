@@ -39,7 +39,10 @@ def mujoco_only_rate(cfg, seed: int) -> float:
     for i in range(len(world.times)):  # pose the scene up front: only rendering is timed
         comp.pose(data, snap, i)
         states.append((data.mocap_pos.copy(), data.mocap_quat.copy(), data.qpos.copy()))
-    with SceneRenderer(comp.model, world.rig.width, world.rig.height, cfg.render.shadows, world.haze > 0) as r:
+    rig = world.rig
+    with SceneRenderer(
+        comp.model, rig.width, rig.height, cfg.render.shadows, world.haze > 0, supersample=cfg.render.supersample
+    ) as r:
         r.rgb(data, comp.cam_ids[0])  # warm-up
         t0 = time.perf_counter()
         for mp, mq, qp in states:

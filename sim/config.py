@@ -84,6 +84,14 @@ class RenderConfig:
     lighting: str = _f("noon", choices=LIGHTING, doc="lighting preset")
     haze: float = _f(0.3, lo=0.0, hi=1.0, doc="distance fog, 0 = clear, 1 = thick")
     antialias: bool = _f(True, doc="multisample anti-aliasing of the RGB images")
+    supersample: int = _f(
+        1,
+        lo=1,
+        hi=4,
+        doc="RGB rendered at this many times the image size and averaged down: edges placed finer than the "
+        "multisampling alone (which locks a small target's stereo toward whole pixels); render time grows "
+        "with its square",
+    )
 
 
 @dataclass
@@ -256,6 +264,12 @@ def _check(obj: Any, where: str) -> None:
         if obj.behaviour == "hover" and obj.unit == "uav":
             pass  # quad-rotor UAVs may hover
     if isinstance(obj, Scenario):
+        big = max(obj.camera.width, obj.camera.height) * obj.render.supersample
+        if big > MAX_IMAGE_SIDE:
+            raise ConfigError(
+                f"{p}render.supersample: {obj.render.supersample} renders {big} px, above the "
+                f"{MAX_IMAGE_SIDE} px buffer limit; lower it or the image size"
+            )
         if obj.camera.hz > obj.imu.hz:
             raise ConfigError(f"{p}imu.hz: {obj.imu.hz} must be at least camera.hz ({obj.camera.hz})")
         ratio = obj.imu.hz / obj.camera.hz

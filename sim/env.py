@@ -107,7 +107,14 @@ class ReconEnv(gym.Env):
         self._comp = compile_world(self._world)
         self._data = mujoco.MjData(self._comp.model)
         w = self._world
-        self._renderer = SceneRenderer(self._comp.model, w.rig.width, w.rig.height, self.cfg.render.shadows, w.haze > 0)
+        self._renderer = SceneRenderer(
+            self._comp.model,
+            w.rig.width,
+            w.rig.height,
+            self.cfg.render.shadows,
+            w.haze > 0,
+            supersample=self.cfg.render.supersample,
+        )
         self._labeller = SceneRenderer(self._comp.model, w.rig.width, w.rig.height, multisample=False)
         xy, yaw = w.agent.planar(0.0)
         self._t = 0.0

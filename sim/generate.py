@@ -109,7 +109,14 @@ def generate(
     n = cfg.frames
     bar = _progress(n, progress)
     writer = SequenceWriter(out, world, comp, modalities)
-    renderer = SceneRenderer(comp.model, rig.width, rig.height, shadows=cfg.render.shadows, fog=world.haze > 0)
+    renderer = SceneRenderer(
+        comp.model,
+        rig.width,
+        rig.height,
+        shadows=cfg.render.shadows,
+        fog=world.haze > 0,
+        supersample=cfg.render.supersample,
+    )
     labeller = SceneRenderer(comp.model, rig.width, rig.height, multisample=False)  # ids and depth, one exact pass
     try:
         t_loop = time.perf_counter()

@@ -294,7 +294,7 @@ def world_xml(world: World) -> tuple[str, dict[str, bytes]]:
     vis = "".join(
         [
             "<visual>",
-            _tag("global", offwidth=rig.width, offheight=rig.height),
+            _tag("global", offwidth=rig.width * cfg.render.supersample, offheight=rig.height * cfg.render.supersample),
             _tag("quality", offsamples=4 if cfg.render.antialias else 0, shadowsize=2048),
             _tag(
                 "map",

@@ -75,24 +75,37 @@ class SceneRenderer:
 
     ``rgb_depth(data, cam)`` -> (uint8 (H, W, 3), float32 planar depth (H, W) in metres, inf where
     nothing was drawn); ``geom_ids(data, cam)`` -> int32 (H, W) geom id per pixel, -1 for sky.
+    With ``supersample`` s > 1, ``rgb`` renders s times the size and averages each s x s block (a
+    box filter, as a sensor's pixel integrates its area); the other passes need s = 1.
     """
 
     def __init__(
-        self, model, width: int, height: int, shadows: bool = False, fog: bool = True, multisample: bool | None = None
+        self,
+        model,
+        width: int,
+        height: int,
+        shadows: bool = False,
+        fog: bool = True,
+        multisample: bool | None = None,
+        supersample: int = 1,
     ):
         """multisample: None = the model's setting; False = a single-sample buffer (exact ids and
         depth per pixel, and cheaper: label passes use it)."""
         mujoco = import_mujoco()
         self._mj = mujoco
-        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+        self.ss = int(supersample)
+        if self.ss < 1:
+            raise RenderError(f"supersample must be >= 1, got {supersample}")
+        W, H = width * self.ss, height * self.ss
+        if W > model.vis.global_.offwidth or H > model.vis.global_.offheight:
             raise RenderError(
-                f"image {width}x{height} is larger than the offscreen buffer "
+                f"image {W}x{H} is larger than the offscreen buffer "
                 f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}"
             )
         self.model = model
         self.width, self.height = width, height
         try:
-            self._gl = mujoco.GLContext(width, height)
+            self._gl = mujoco.GLContext(W, H)
             self._gl.make_current()
         except Exception as e:  # noqa: BLE001 - the backend's own error is kept in the message
             raise RenderError(f"{GL_HELP} (MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {e})") from None
@@ -107,7 +120,7 @@ class SceneRenderer:
         self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._scene = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom + 100))
         self._opt = mujoco.MjvOption()
-        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._rect = mujoco.MjrRect(0, 0, W, H)
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._shadows = shadows
@@ -115,8 +128,8 @@ class SceneRenderer:
         ext = model.stat.extent
         self.znear = float(model.vis.map.znear * ext)
         self.zfar = float(model.vis.map.zfar * ext)
-        self._rgb = np.empty((height, width, 3), np.uint8)
-        self._depth = np.empty((height, width), np.float32)
+        self._rgb = np.empty((H, W, 3), np.uint8)
+        self._depth = np.empty((H, W), np.float32)
 
     def _update(self, data, cam_id: int) -> None:
         mj = self._mj
@@ -135,15 +148,25 @@ class SceneRenderer:
         self._update(data, cam_id)
         mj.mjr_render(self._rect, self._scene, self._ctx)
         mj.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
-        return np.flipud(self._rgb).copy()
+        img = np.flipud(self._rgb)
+        if self.ss == 1:
+            return img.copy()
+        s, n = self.ss, self.ss * self.ss
+        block = img.reshape(self.height, s, self.width, s, 3).sum((1, 3), dtype=np.uint32)
+        return ((block + n // 2) // n).astype(np.uint8)  # rounded, in integers: the same bytes anywhere
 
     def rgb_depth(self, data, cam_id: int) -> tuple[np.ndarray, np.ndarray]:
+        self._single("rgb_depth")
         mj = self._mj
         self._gl.make_current()
         self._update(data, cam_id)
         mj.mjr_render(self._rect, self._scene, self._ctx)
         mj.mjr_readPixels(self._rgb, self._depth, self._rect, self._ctx)
         return np.flipud(self._rgb).copy(), np.flipud(self.linear_depth(self._depth))
+
+    def _single(self, what: str) -> None:
+        if self.ss != 1:
+            raise RenderError(f"{what} needs a renderer without supersampling (this one renders {self.ss}x)")
 
     def linear_depth(self, zbuf: np.ndarray) -> np.ndarray:
         """Planar depth (m) from MuJoCo's depth buffer (zero at the far plane); inf at the far plane."""
@@ -161,6 +184,7 @@ class SceneRenderer:
     def geom_ids_depth(self, data, cam_id: int, with_depth: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Geom id per pixel (int32 (H, W), -1 = nothing drawn) and, from the same pass, planar
         depth (float32 (H, W) metres, inf = nothing drawn)."""
+        self._single("geom_ids_depth")
         mj = self._mj
         self._gl.make_current()
         self._update(data, cam_id)

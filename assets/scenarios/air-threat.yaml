@@ -1,11 +1,13 @@
 # A UAV agent over woodland: helicopters fly and hover, UAVs cross fast, ground units below.
 name: air-threat
-version: 1
+version: 2  # v2: RGB rendered at twice the size and averaged down (render.supersample)
 description: UAV agent; two helicopters (flying, hovering), two fast UAVs, ground units below
 frames: 100
 seed: 2
 camera: {tilt_deg: 12.0, mount_xyz_m: [0.3, 0.0, -0.2]}
-render: {lighting: noon, haze: 0.35}
+# its targets are 10-20 px wide at 60-150 m: with 4x multisampling alone their edges, and so their
+# stereo, lock toward whole pixels (README, session 21)
+render: {lighting: noon, haze: 0.35, supersample: 2}
 agent: {kind: uav, altitude_m: 28.0, speed_mps: 12.0, turns: [{t_s: 4.0, yaw_rate_dps: -110, duration_s: 1.2}]}
 targets:
   - {unit: hel, behaviour: fly, speed_mps: 22, distance_m: [60, 90], appear_s: 2.0, altitude_m: 25}

@@ -19,7 +19,7 @@ def run(*args, env=None):
 def test_scenarios_lists_presets(capsys):
     assert main(["scenarios"]) == 0
     out = capsys.readouterr().out
-    for name in ("default-v1", "convoy-v1", "air-threat-v1", "urban-v1", "train-v1"):
+    for name in ("default-v1", "convoy-v1", "air-threat-v2", "urban-v1", "train-v1"):
         assert name in out
     assert main(["scenarios", "--fields"]) == 0
     assert "camera.baseline_m" in capsys.readouterr().out

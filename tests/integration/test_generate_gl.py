@@ -232,3 +232,28 @@ def test_preview_writes_sheet_and_video(seq_dir):
     cap = cv2.VideoCapture(str(video))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == N_FRAMES
     cap.release()
+
+
+def test_supersampled_rgb_is_the_box_average_of_the_larger_render():
+    from sim.mjcf import compile_world
+    from sim.render import RenderError, SceneRenderer, import_mujoco
+    from sim.world import build_world
+
+    mujoco = import_mujoco()
+    cfg = config.load("default", {"frames": 2, "camera": {"width": 160, "height": 120}, "render": {"supersample": 2}})
+    comp = compile_world(build_world(cfg, 0))
+    assert comp.model.vis.global_.offwidth >= 320 and comp.model.vis.global_.offheight >= 240
+    data = mujoco.MjData(comp.model)
+    comp.pose(data, build_world(cfg, 0).sample(), 0)
+    cam = comp.cam_ids[0]
+    with SceneRenderer(comp.model, 160, 120, supersample=2) as r2, SceneRenderer(comp.model, 320, 240) as big:
+        small = r2.rgb(data, cam)
+        full = big.rgb(data, cam).astype(np.int64)
+        with pytest.raises(RenderError, match="without supersampling"):
+            r2.geom_ids_depth(data, cam)
+    assert small.shape == (120, 160, 3) and small.dtype == np.uint8
+    want = (full.reshape(120, 2, 160, 2, 3).sum((1, 3)) + 2) // 4
+    np.testing.assert_array_equal(small, want)
+    assert np.abs(np.diff(small.astype(int), axis=1)).mean() > 1.0  # a real image, not a flat one
+    with pytest.raises(config.ConfigError, match="render.supersample"):
+        config.load("default", {"camera": {"width": 1280}, "render": {"supersample": 4}})
