@@ -8,10 +8,10 @@ Each sequence's run and its evaluation go to --out/<sequence name>/ (run output 
 sequence already evaluated there is not run again. Prints each sequence's scores, the target
 RMSE's median and mean per scenario and over all; writes them to --out/sweep.json.
 
-``--priors oracle:target-depth`` (perception.priors.ORACLES) runs the GT priors with the true
-depth inside the targets' masks: the same sweep with and without
-shows how much of the target error the targets' stereo causes (an error budget, never a fair
-comparison).
+``--priors oracle:NAME`` (perception.priors.ORACLES: target-depth, parked-heading, or both
+joined by +) runs the GT priors with the true depth inside the targets' masks, or the true
+heading of the parked ones: the same sweep with and without shows how much of the target error
+the targets' stereo, or their heading search, causes (an error budget, never a fair comparison).
 """
 
 from __future__ import annotations

@@ -105,7 +105,7 @@ class OraclePriors(GTPriors):
     def __init__(self, seq: fmt.Sequence, oracle: str):
         names = oracle.split("+")
         bad = [n for n in names if n not in ORACLES]
-        if bad or not names:
+        if bad:
             raise ValueError(
                 f"unknown oracle {oracle!r}: use oracle:NAME, NAME one of {', '.join(ORACLES)} (or several joined by +)"
             )

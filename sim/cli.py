@@ -384,10 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument(
         "--priors",
         default="gt",
-        help="gt (GT masks + flow), a priors name, socket:HOST:PORT, or an error-budget oracle: "
-        "oracle:target-depth|parked-heading|target-depth+parked-heading (an error budget, never a fair "
-        "comparison: the GT priors and the true depth inside the targets' masks, or the true heading of the "
-        "parked ones)",
+        help="gt (GT masks + flow), a priors name, socket:HOST:PORT, or an error-budget oracle, never a fair "
+        "comparison: oracle:target-depth|parked-heading|target-depth+parked-heading (the GT priors and the true "
+        "depth inside the targets' masks, or the true heading of the parked ones)",
     )
     sl.add_argument("--mode", choices=["full", "static"], default="full")
     sl.add_argument(
