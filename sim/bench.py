@@ -28,7 +28,7 @@ from sim.world import build_world
 def mujoco_only_rate(cfg, seed: int) -> float:
     """Stereo pairs per second for rendering the sequence's RGB images with nothing else."""
     from sim.mjcf import compile_world
-    from sim.render import SceneRenderer, import_mujoco
+    from sim.render import import_mujoco, rgb_renderer
 
     mujoco = import_mujoco()
     world = build_world(cfg, seed)
@@ -39,10 +39,7 @@ def mujoco_only_rate(cfg, seed: int) -> float:
     for i in range(len(world.times)):  # pose the scene up front: only rendering is timed
         comp.pose(data, snap, i)
         states.append((data.mocap_pos.copy(), data.mocap_quat.copy(), data.qpos.copy()))
-    rig = world.rig
-    with SceneRenderer(
-        comp.model, rig.width, rig.height, cfg.render.shadows, world.haze > 0, supersample=cfg.render.supersample
-    ) as r:
+    with rgb_renderer(comp.model, world, cfg.render) as r:
         r.rgb(data, comp.cam_ids[0])  # warm-up
         t0 = time.perf_counter()
         for mp, mq, qp in states:

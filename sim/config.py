@@ -89,8 +89,8 @@ class RenderConfig:
         lo=1,
         hi=4,
         doc="RGB rendered at this many times the image size and averaged down: edges placed finer than the "
-        "multisampling alone (which locks a small target's stereo toward whole pixels); render time grows "
-        "with its square",
+        "multisampling alone (which locks a small target's stereo toward whole pixels); its square times the "
+        "pixels (bfm generate about 2x slower at 2)",
     )
 
 

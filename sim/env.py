@@ -95,7 +95,7 @@ class ReconEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         from sim.mjcf import compile_world
-        from sim.render import SceneRenderer, import_mujoco
+        from sim.render import SceneRenderer, import_mujoco, rgb_renderer
 
         if self.record is not None and (self._writer is not None or self._recorded):
             raise RuntimeError(f"record={self.record} holds one episode: make a new environment per recorded episode")
@@ -107,14 +107,7 @@ class ReconEnv(gym.Env):
         self._comp = compile_world(self._world)
         self._data = mujoco.MjData(self._comp.model)
         w = self._world
-        self._renderer = SceneRenderer(
-            self._comp.model,
-            w.rig.width,
-            w.rig.height,
-            self.cfg.render.shadows,
-            w.haze > 0,
-            supersample=self.cfg.render.supersample,
-        )
+        self._renderer = rgb_renderer(self._comp.model, w, self.cfg.render)
         self._labeller = SceneRenderer(self._comp.model, w.rig.width, w.rig.height, multisample=False)
         xy, yaw = w.agent.planar(0.0)
         self._t = 0.0

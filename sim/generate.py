@@ -94,7 +94,7 @@ def generate(
     if modalities not in fmt.MODALITY_SETS:
         raise ValueError(f"modalities must be one of {', '.join(fmt.MODALITY_SETS)}, got {modalities!r}")
     from sim.mjcf import compile_world
-    from sim.render import SceneRenderer, import_mujoco
+    from sim.render import SceneRenderer, import_mujoco, rgb_renderer
 
     out = Path(out)
     seed = cfg.seed if seed is None else int(seed)
@@ -109,14 +109,7 @@ def generate(
     n = cfg.frames
     bar = _progress(n, progress)
     writer = SequenceWriter(out, world, comp, modalities)
-    renderer = SceneRenderer(
-        comp.model,
-        rig.width,
-        rig.height,
-        shadows=cfg.render.shadows,
-        fog=world.haze > 0,
-        supersample=cfg.render.supersample,
-    )
+    renderer = rgb_renderer(comp.model, world, cfg.render)
     labeller = SceneRenderer(comp.model, rig.width, rig.height, multisample=False)  # ids and depth, one exact pass
     try:
         t_loop = time.perf_counter()

@@ -228,3 +228,16 @@ class SceneRenderer:
             self.close()
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
+
+
+def rgb_renderer(model, world, render_cfg) -> SceneRenderer:
+    """The RGB renderer of a built world as its scenario's ``render`` settings ask (shadows,
+    supersampling; MuJoCo's fog where the world has haze)."""
+    return SceneRenderer(
+        model,
+        world.rig.width,
+        world.rig.height,
+        shadows=render_cfg.shadows,
+        fog=world.haze > 0,
+        supersample=render_cfg.supersample,
+    )
