@@ -3,7 +3,8 @@ their medians, to compare SlamConfig settings on the same sequences.
 
     python -m eval.sweep --seqs runs/evalset/* --out runs/sweep/NAME [--priors gt] [--set KEY=VALUE ...]
 
-``--set`` takes SlamConfig fields (JSON values: ``--set imu_prior_sigma_deg=0.03 gyro_bias=true``).
+``--set`` takes SlamConfig fields, each value of the field's type (``--set imu_prior_sigma_deg=0.03
+gyro_bias=false backend=window``); a wrong type is refused.
 Each sequence's run and its evaluation go to --out/<sequence name>/ (run output + eval.json); a
 sequence already evaluated there is not run again. Prints each sequence's scores, the target
 RMSE's median and mean per scenario and over all; writes them to --out/sweep.json.
@@ -23,24 +24,52 @@ from pathlib import Path
 
 import numpy as np
 
+_TRUE, _FALSE = {"true", "1", "yes", "on"}, {"false", "0", "no", "off"}
+
+
+def _setting(name: str, text: str, default):
+    """text as a value of the SlamConfig field ``name``, of its default's type. A bool is
+    true/false (1/0, yes/no, on/off, any case): ``klt_refine=False`` had been the string "False",
+    which Python takes as true, so the setting ran the default and said otherwise."""
+    bad = f"--set {name}={text}: {name} takes"
+    if isinstance(default, bool):
+        if text.lower() in _TRUE | _FALSE:
+            return text.lower() in _TRUE
+        raise ValueError(f"{bad} true or false")
+    if isinstance(default, int):
+        try:
+            return int(text)
+        except ValueError:
+            raise ValueError(f"{bad} an integer") from None
+    if isinstance(default, float):
+        try:
+            return float(text)
+        except ValueError:
+            raise ValueError(f"{bad} a number") from None
+    if isinstance(default, str):
+        return json.loads(text) if text.startswith('"') else text  # window or "window"
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        raise ValueError(f"{bad} a JSON value like {json.dumps(default)}") from None
+
 
 def parse_settings(pairs: list[str]) -> dict:
-    from dataclasses import fields
+    """--set KEY=VALUE pairs as {SlamConfig field: value of the field's type}; an unknown field
+    or a value of the wrong type is refused, naming the field."""
+    from dataclasses import MISSING, fields
 
     from perception.slam.system import SlamConfig
 
-    names = {f.name for f in fields(SlamConfig)}
+    defaults = {f.name: f.default for f in fields(SlamConfig)}
     out = {}
     for p in pairs:
         if "=" not in p:
             raise ValueError(f"--set {p!r}: write KEY=VALUE, e.g. imu_prior_sigma_deg=0.03")
         k, v = p.split("=", 1)
-        if k not in names:
-            raise ValueError(f"--set {k}: not a SlamConfig field (fields: {', '.join(sorted(names))})")
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k] = v
+        if k not in defaults:
+            raise ValueError(f"--set {k}: not a SlamConfig field (fields: {', '.join(sorted(defaults))})")
+        out[k] = v if defaults[k] is MISSING else _setting(k, v, defaults[k])
     return out
 
 

@@ -52,6 +52,21 @@ def test_sweep_settings_are_slam_config_fields_with_json_values():
         parse_settings(["gyro_bias"])
 
 
+def test_sweep_settings_take_the_fields_types_and_refuse_others():
+    from eval.sweep import parse_settings
+
+    # "False" had been the string "False", which is true: the run kept klt_refine on
+    got = parse_settings(["klt_refine=False", "gyro_bias=on", "window=10", "max_depth_m=150", 'backend="window"'])
+    assert got == {"klt_refine": False, "gyro_bias": True, "window": 10, "max_depth_m": 150.0, "backend": "window"}
+    assert type(got["window"]) is int and type(got["max_depth_m"]) is float
+    with pytest.raises(ValueError, match="klt_refine=maybe: klt_refine takes true or false"):
+        parse_settings(["klt_refine=maybe"])
+    with pytest.raises(ValueError, match="window=1.5: window takes an integer"):
+        parse_settings(["window=1.5"])
+    with pytest.raises(ValueError, match="max_depth_m=far: max_depth_m takes a number"):
+        parse_settings(["max_depth_m=far"])
+
+
 def test_a_sweep_summarises_the_target_rmse_per_scenario():
     from eval.sweep import summarise
 
