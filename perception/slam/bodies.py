@@ -366,6 +366,7 @@ class HeadingSearch:
         self.fine = False
         self.front = np.zeros(2)  # evidence-weighted sum of the slewing part's world directions
         self.px = 0  # the largest mask (pixels) screened (kept by the caller)
+        self.whole = False  # whether a view it screened was whole, not cut by the image border (the caller's)
         self.coarse = -1  # index of the coarse round's best, once it is done
         self._start((np.array(heading_yaws(n)) + start) % (2 * np.pi))
 

@@ -275,12 +275,22 @@ def pnp(
     T = refine_lm(K, P[mask], uv[mask], T)
     err = reprojection_errors(K, P, uv, T)
     if inlier_sigmas > 0:
-        tau = min(max(inlier_sigmas * 1.4826 * float(np.median(err[mask])), min_inlier_px), reproj_px)
+        tau = inlier_threshold(err[mask], inlier_sigmas, reproj_px, min_inlier_px)
         tight = err < tau
         if tight.sum() >= 12:
             T = refine_lm(K, P[tight], uv[tight], T)
             return T, reprojection_errors(K, P, uv, T) < tau
     return T, err < reproj_px
+
+
+def inlier_threshold(
+    inlier_err: np.ndarray, inlier_sigmas: float, reproj_px: float, min_inlier_px: float = 0.05
+) -> float:
+    """pnp's inlier bound (px): ``inlier_sigmas`` robust sigmas (1.4826 times the median) of the
+    fit's inlier residuals, within [min_inlier_px, reproj_px]; reproj_px when inlier_sigmas is 0."""
+    if inlier_sigmas <= 0 or len(inlier_err) == 0:
+        return reproj_px
+    return min(max(inlier_sigmas * 1.4826 * float(np.median(inlier_err)), min_inlier_px), reproj_px)
 
 
 def reprojection_errors(K, P, uv, T) -> np.ndarray:

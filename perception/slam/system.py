@@ -135,6 +135,15 @@ class SlamConfig:
     orb_features: int = 1500
     max_depth_m: float = 60.0  # stereo depth beyond this is too noisy for pose estimation
     far_depth_m: float = 200.0  # ... unless too few points are nearer: then up to this
+    # static points between max_depth_m and this (m) join the pose's last refinement where they
+    # agree with the near points' fit (0 or <= max_depth_m: none). Far points fix the rotation best
+    # (their image motion hardly depends on their depth), but not the translation: in the RANSAC
+    # itself they outvote the near points (learned priors, default seed 10, frame 31: 18 points of
+    # an unmasked target 10 m away became inliers, the pose 9 cm off). At 60 m air-threat's pose
+    # used only the ground's near band at the image's bottom, and its rotation drifted 0.06-0.29 deg
+    # (median over the 60 frames after alignment) in one direction; with these 0.02-0.13 deg (README,
+    # session 22)
+    rotation_depth_m: float = 150.0
     min_inliers: int = 15
     reproj_px: float = 2.0
     init_frames: int = 10
@@ -461,6 +470,7 @@ class SlamConfig:
             "research_growth",
             "research_growth_tank",
             "rebase_var",
+            "rotation_depth_m",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
@@ -874,11 +884,12 @@ class DynamicSLAM:
         p = prev["feats"]
         static_tags = {0} | self._static_tags(k - 1)
         static = np.isin(p.tag, list(static_tags)) & (p.depth > 0.5)
-        sel = static & (p.depth < cfg.max_depth_m)
-        if sel.sum() < FAR_FALLBACK_INLIERS * cfg.min_inliers:
+        near_limit = cfg.max_depth_m
+        if (static & (p.depth < near_limit)).sum() < FAR_FALLBACK_INLIERS * cfg.min_inliers:
             # a high or open view where nearly all the ground is far: the far points join. Their
             # depth is poor, but the image motion of a point 100 m away hardly depends on it
-            sel = static & (p.depth < cfg.far_depth_m)
+            near_limit = cfg.far_depth_m
+        sel = static & (p.depth < max(near_limit, cfg.rotation_depth_m))
         sub = fe.Features(p.uv[sel], p.desc[sel], p.depth[sel], p.tag[sel], p.track[sel])
         if cfg.use_flow and prev["flow"] is not None:
             idx, uv, cur_idx = fe.flow_matches(sub, feats, prev["flow"])
@@ -899,10 +910,24 @@ class DynamicSLAM:
             near = fe.reprojection_errors(self.K, P, uv, guess) < cfg.imu_gate_px
             if near.sum() >= max(cfg.min_inliers, 0.3 * len(P)):
                 idx, uv, cur_idx, P = idx[near], uv[near], cur_idx[near], P[near]
-        T, inl = fe.pnp(self.K, P, uv, guess, cfg.reproj_px, seed=cfg.seed + k, inlier_sigmas=cfg.inlier_sigmas)
-        if T is None or inl.sum() < cfg.min_inliers:
+        close = P[:, 2] < near_limit
+        T, inl_close = fe.pnp(
+            self.K, P[close], uv[close], guess, cfg.reproj_px, seed=cfg.seed + k, inlier_sigmas=cfg.inlier_sigmas
+        )
+        if T is None or inl_close.sum() < cfg.min_inliers:
             self.lost.append(k)
             return X_prev @ inv_T(guess)
+        inl = np.zeros(len(P), bool)
+        inl[close] = inl_close
+        if not close.all():  # the far points that agree with the close points' motion refine it
+            tau = fe.inlier_threshold(
+                fe.reprojection_errors(self.K, P[close][inl_close], uv[close][inl_close], T),
+                cfg.inlier_sigmas,
+                cfg.reproj_px,
+            )
+            inl[~close] = fe.reprojection_errors(self.K, P[~close], uv[~close], T) < tau
+            if inl[~close].any():
+                T = fe.refine_lm(self.K, P[inl], uv[inl], T)
         T_vision = T  # the motion vision alone gives, before the IMU's prior pulls it
         if prior is not None:
             T = fe.refine_lm(self.K, P[inl], uv[inl], T, prior=prior)
@@ -1272,6 +1297,14 @@ class DynamicSLAM:
             return None
         search = research = None
         px = int(mask.sum())
+        # a mask cut by the image border screens no second heading search: its costs are of part
+        # of a body, and one scored on a parked truck's last, cut frames (urban seed 12, 370 -> 84
+        # px) turned it 90 deg and moved its whole track 1.4 m (the smoother's one place). The
+        # first search screens cut masks while it has seen no others (without them a target cut in
+        # every frame had no fit and no row, convoy seed 13, and others theirs only later: misses
+        # 674 -> 902 of the 24 sequences' 5,485 observations), and starts again at the first whole
+        # one; settled on cut views alone, the heading is searched again from the first whole one
+        cut = cut_by_border(mask)
         if oracle_R_cam_obj is not None:
             R = self.X[-1][:3, :3] @ oracle_R_cam_obj
             track.yaw = float(np.arctan2(R[1, 0], R[0, 0]))
@@ -1280,19 +1313,22 @@ class DynamicSLAM:
             track.yaw = float(np.arctan2(vel[1], vel[0]))
             track.heading = track.research = None  # it drives: it heads where it goes, and its turret is fixed
         elif track.yaw is None:
-            if track.heading is None:
+            if track.heading is None or (not cut and not track.heading.whole):
                 track.heading = HeadingSearch(self.cfg.body_yaws)
             if track.heading.done:
                 track.yaw = track.heading.best
             else:
                 search = track.heading
                 search.px = max(search.px, px)
+                search.whole = search.whole or not cut
         elif track.heading is not None:
             # a settled heading is searched again, alongside, once the mask has grown enough
             growth = self.cfg.research_growth_tank if track.class_id in SLEWING_CLASSES else self.cfg.research_growth
-            if growth > 0 and track.research is None and px >= growth * track.heading.px:
+            again = px >= growth * track.heading.px or not track.heading.whole
+            if growth > 0 and track.research is None and again and not cut:
                 track.research = HeadingSearch(self.cfg.body_yaws, start=track.yaw)  # the heading is one
-            research = track.research
+                track.research.whole = True
+            research = None if cut else track.research
             if research is not None:
                 research.px = max(research.px, px)
         # start where the track's filter expects the target (smoother than this frame's centroid)
@@ -1368,7 +1404,6 @@ class DynamicSLAM:
                     fit = turned if turned is not None else fit  # this view's centre with the turned hull
         # the centroid of a target cut by the image border is metres off: there the fit is
         # checked against its start (the track's prediction) instead
-        cut = cut_by_border(mask)
         if fit is None or np.linalg.norm(fit.centre - (start if cut else c)) > BODY_MAX_SHIFT_M:
             return None
         self.body_fits += 1

@@ -390,6 +390,7 @@ def _parked_track(class_id, template, yaw, **cfg):
     tr = Track(1)
     tr.votes[class_id] = 5
     tr.heading = HeadingSearch(12)
+    tr.heading.whole = True  # on views the image border did not cut
     tr.yaw = yaw
     return slam, tr
 
@@ -428,17 +429,40 @@ def test_a_parked_tanks_settled_heading_turns_round_when_its_gun_points_behind(t
     assert slam.flips == (1 if turned else 0)
 
 
-@pytest.mark.parametrize("grown", [True, False])
+def test_a_mask_cut_by_the_border_screens_no_second_search():
+    """A second heading search is scored on whole views only: a mask cut by the image border (its
+    costs are of part of a body) leaves the search's costs as they were and starts none."""
+    yaw = 0.6
+    slam, tr = _parked_track(8, _cab_template(), yaw + np.pi / 2, flip_views=0, research_growth=1.5)
+    T = _camera(pos=(0.0, 0.0, 2.0))
+    slam.X = [T]
+    mask, depth = _cab_view(T, yaw)
+    tr.heading.px = int(mask.sum()) // 2  # grown enough for a second search
+    cut = mask.copy()
+    cut[:, :3] = False
+    cut[int(np.median(np.nonzero(mask)[0])), 0] = True  # the body goes on past the left border
+    assert slam._body(tr, cut, depth, START, None, static=True) is not None  # fitted on its heading
+    assert tr.research is None
+    slam._body(tr, mask, depth, START, None, static=True)
+    assert tr.research is not None and tr.research.count.sum() > 0
+    screened = tr.research.count.sum()
+    slam._body(tr, cut, depth, START, None, static=True)
+    assert tr.research.count.sum() == screened
+
+
+@pytest.mark.parametrize("grown", [True, False, "cut views only"])
 def test_a_settled_heading_is_searched_again_once_the_mask_has_grown(grown):
     """A parked target whose heading search settled a quarter turn off on small masks is searched
     again, alongside the fit that keeps the heading, once its mask has research_growth times the
     pixels the first search saw; the new search's best replaces it. While the mask has not grown
-    that much, the heading stays."""
+    that much, the heading stays, unless the first search saw only masks cut by the image border:
+    then the first whole view starts the second search."""
     yaw = 0.6
     slam, tr = _parked_track(8, _cab_template(), yaw + np.pi / 2, flip_views=0, research_growth=1.5)
     T = _camera(pos=(0.0, 0.0, 2.0))
     px = int(_cab_view(T, yaw)[0].sum())
-    tr.heading.px = px // 2 if grown else px  # the masks the first search screened
+    tr.heading.px = px // 2 if grown is True else px  # the masks the first search screened
+    tr.heading.whole = grown != "cut views only"
     errors, rebased = [], []
     for k in range(12):
         T = _camera(pos=(0.0, -0.3 * k, 2.0))  # the agent drives by

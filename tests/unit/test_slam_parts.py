@@ -489,6 +489,44 @@ def test_far_points_carry_the_pose_when_no_near_ones_are_left(far_depth_m):
         assert slam.lost == [1]
 
 
+def _near_and_far_view(seed: int):
+    """Camera k-1 -> k, its features and flow: 60 static points 8-50 m away with 0.3 px match
+    noise, 200 at 70-150 m with 0.02 px, and 20 far ones 3 px off (a target the masks missed)."""
+    rng = np.random.default_rng(seed)
+    T_true = make_T(so3_exp([0.01, -0.03, 0.004]), [0.05, 0.0, 0.8])
+    cells = rng.choice(560 * 240, 280, replace=False)  # distinct whole pixels, where the flow holds
+    ij = np.column_stack([40 + cells % 560, 200 + cells // 560])
+    z = np.r_[rng.uniform(8, 50, 60), rng.uniform(70, 150, 220)]
+    uv = ij.astype(float)
+    X = fe.backproject(K, uv, z) @ T_true[:3, :3].T + T_true[:3, 3]
+    uv1 = np.column_stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]])
+    uv1[:60] += rng.normal(0, 0.3, (60, 2))
+    uv1[60:260] += rng.normal(0, 0.02, (200, 2))
+    uv1[260:, 0] += 3.0
+    flow = np.zeros((480, 640, 2), np.float32)
+    flow[ij[:, 1], ij[:, 0]] = uv1 - uv
+    n = len(uv)
+    return T_true, fe.Features(uv, np.zeros((n, 32), np.uint8), z, np.zeros(n, np.int64), np.arange(n)), flow
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_far_points_that_agree_with_the_near_fit_sharpen_the_rotation(seed):
+    """Points beyond max_depth_m (up to rotation_depth_m) join the pose's last refinement where
+    they agree with the near points' fit: the rotation comes out several times sharper, the
+    translation no worse, and the far cluster that moves stays out (within 3 px it would have
+    turned the pose by ~0.04 deg)."""
+    errs = []
+    for rotation_depth_m in (150.0, 0.0):
+        T_true, feats, flow = _near_and_far_view(seed)
+        slam = _bare_slam(rotation_depth_m=rotation_depth_m)
+        slam._predict = lambda k: (np.eye(4), None)
+        E = slam._track(1, {"feats": feats, "flow": flow}, _no_features()) @ T_true
+        errs.append((rot_angle_deg(E[:3, :3]), float(np.linalg.norm(E[:3, 3]))))
+    (rot_on, t_on), (rot_off, t_off) = errs
+    assert rot_on < 0.006 and rot_on < 0.4 * rot_off
+    assert t_on < 0.015 and t_on < t_off + 0.003
+
+
 def test_far_depth_below_max_depth_is_refused():
     from perception.slam.system import SlamConfig
 
