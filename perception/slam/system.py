@@ -80,6 +80,7 @@ from sim.geometry import inv_T, make_T, so3_log
 # convoy 2.28 / 1.57 / 1.15 m, default 1.48 / 1.48 / 0.99 m, air-threat 2.57 / 2.25 / 2.25 m; GT
 # priors unchanged but for air-threat's IDF1 (0.77 -> 0.72 with 5 m; RMSE 2.86 -> 2.87 m)
 REID_MAX_M = 5.0
+TRACK_SNAP_PX = 0.1  # see DynamicSLAM._track: a landmark's track goes on only this near its keypoint
 FAR_FALLBACK_INLIERS = 3  # fewer near static points than this many times min_inliers: far ones join
 BODY_MAX_SHIFT_M = 3.0  # a body fit farther than this from the centroid estimate is not trusted
 # a second heading search's turn smaller than this leaves the filter's place (SlamConfig.rebase_var):
@@ -942,7 +943,12 @@ class DynamicSLAM:
         if self.imu_on and not self.tight and cfg.gyro_bias and (k - 1) not in self.lost:
             self._observe_gyro_bias(k, T_vision, P[inl], uv[inl])
         X = X_prev @ inv_T(T)
-        ok = inl & (cur_idx >= 0)  # inlier matches continue their landmark's track
+        # inlier matches continue their landmark's track where the keypoint they snapped to is the
+        # point Lucas-Kanade followed: flow_matches snaps to any keypoint within 2.5 px whose
+        # descriptor agrees, often another corner, and the back end's landmarks then joined two
+        # points (--backend window, air-threat GT priors, ATE 127-345 -> 18-73 mm)
+        ok = inl & (cur_idx >= 0)
+        ok[ok] = np.linalg.norm(uv[ok] - feats.uv[cur_idx[ok]], axis=1) < TRACK_SNAP_PX
         feats.track[cur_idx[ok]] = sub.track[idx[ok]]
         if k % cfg.map_every == 0:
             self.map_pts.append(P[inl] @ X_prev[:3, :3].T + X_prev[:3, 3])

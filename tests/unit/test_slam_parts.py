@@ -527,6 +527,37 @@ def test_far_points_that_agree_with_the_near_fit_sharpen_the_rotation(seed):
     assert t_on < 0.015 and t_on < t_off + 0.003
 
 
+def test_a_landmark_track_goes_on_only_where_the_keypoint_is_the_point_lucas_kanade_followed():
+    """The camera turns (a homography between two textured images): 40 keypoints of frame k sit
+    where the points of k-1 went, 40 others 1.2 px off (another corner, within flow_matches' snap
+    radius). Lucas-Kanade follows each point to its true place; only the first 40 continue their
+    landmark's track (the back end's), the others start new ones."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    prev = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 2.0)
+    prev = cv2.normalize(prev, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    H = K @ so3_exp([0.0, 0.01, 0.0]) @ np.linalg.inv(K)
+    cur = cv2.warpPerspective(prev, H, (640, 480), flags=cv2.INTER_LINEAR)
+    ys, xs = np.mgrid[0:480, 0:640].astype(np.float64)
+    to = np.stack([xs, ys, np.ones_like(xs)], -1) @ H.T
+    flow = (to[..., :2] / to[..., 2:] - np.stack([xs, ys], -1)).astype(np.float32)
+    uv = np.stack(np.meshgrid(np.arange(100, 560, 50), np.arange(100, 400, 40)), -1).reshape(-1, 2).astype(float)
+    n, half = len(uv), len(uv) // 2
+    moved = np.c_[uv, np.ones(n)] @ H.T
+    cur_uv = moved[:, :2] / moved[:, 2:]
+    cur_uv[half:, 0] += 1.2
+    desc = np.zeros((n, 32), np.uint8)  # every descriptor agrees: the snap takes the nearest keypoint
+    p = fe.Features(uv, desc, np.full(n, 30.0), np.zeros(n, np.int64), np.arange(n), gray=prev)
+    c = fe.Features(cur_uv, desc, np.full(n, 30.0), np.zeros(n, np.int64), 1000 + np.arange(n), gray=cur)
+    slam = _bare_slam()
+    slam._predict = lambda k: (np.eye(4), None)
+    X_k = slam._track(1, {"feats": p, "flow": flow}, c)
+    assert slam.lost == [] and rot_angle_deg(X_k[:3, :3] @ so3_exp([0.0, 0.01, 0.0])) < 0.01
+    assert (c.track[:half] == np.arange(half)).all()
+    assert (c.track[half:] == 1000 + np.arange(half, n)).all()
+
+
 def test_far_depth_below_max_depth_is_refused():
     from perception.slam.system import SlamConfig
 
