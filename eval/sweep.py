@@ -47,7 +47,7 @@ def _setting(name: str, text: str, default):
         except ValueError:
             raise ValueError(f"{bad} a number") from None
     if isinstance(default, str):
-        return json.loads(text) if text.startswith('"') else text  # window or "window"
+        return text[1:-1] if len(text) >= 2 and text[0] == text[-1] == '"' else text  # window or "window"
     try:
         return json.loads(text)
     except json.JSONDecodeError:

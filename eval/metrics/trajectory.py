@@ -102,12 +102,18 @@ def agent_scores(
     a = ate(T_gt[ig], T_est[ie])
     r = rpe(T_gt[ig], T_est[ie])
     A_pose = pose_alignment(T_gt[ig], T_est[ie])
+    rot_err = rot_angle_deg(np.swapaxes(T_gt[ig][:, :3, :3], 1, 2) @ A_pose[:3, :3] @ T_est[ie][:, :3, :3])
     frames_lost = int(len(t_gt) - len(ig)) + (int(np.sum(lost[ie])) if lost is not None else 0)
     return {
         "ate_rmse_m": a["ate_rmse_m"],
         "ate_mean_m": a["ate_mean_m"],
         "ate_max_m": a["ate_max_m"],
         **r,
+        # the camera's orientation error per frame after the alignment that uses the orientations
+        # (the one the targets are scored through): a rotation drift of 0.2 deg moves a target 100
+        # m away by 0.35 m
+        "rot_error_median_deg": float(np.median(rot_err)),
+        "rot_error_max_deg": float(np.max(rot_err)),
         "frames_lost": frames_lost,
         "frames_scored": int(len(ig)),
         "path_length_m": path_length(T_gt),

@@ -142,7 +142,7 @@ class SlamConfig:
     # itself they outvote the near points (learned priors, default seed 10, frame 31: 18 points of
     # an unmasked target 10 m away became inliers, the pose 9 cm off). At 60 m air-threat's pose
     # used only the ground's near band at the image's bottom, and its rotation drifted 0.06-0.29 deg
-    # (median over the 60 frames after alignment) in one direction; with these 0.02-0.13 deg (README,
+    # (`bfm eval`'s agent.rot_error_median_deg) in one direction; with these 0.02-0.13 deg (README,
     # session 22)
     rotation_depth_m: float = 150.0
     min_inliers: int = 15

@@ -592,6 +592,17 @@ class TestTrajectory:
         s = trajectory.agent_scores(t_ns, T_gt, t_est, T_est, lost)
         assert s["frames_lost"] == 7 and s["frames_scored"] == 35
 
+    def test_agent_scores_measure_the_cameras_rotation_error_after_alignment(self):
+        """A whole-trajectory rotation is aligned away; one frame turned by 1 deg stays 1 deg off."""
+        t_ns, T_gt = _curve(41)
+        B = _random_rigid(_rng(), 50.0)
+        T_est = B @ T_gt
+        s = trajectory.agent_scores(t_ns, T_gt, t_ns, T_est)
+        assert s["rot_error_median_deg"] < 1e-6 and s["rot_error_max_deg"] < 1e-6
+        T_est[20, :3, :3] = T_est[20, :3, :3] @ rpy_to_rot(np.array(0.0), np.array(0.0), np.radians(1.0))
+        s = trajectory.agent_scores(t_ns, T_gt, t_ns, T_est)
+        assert s["rot_error_median_deg"] < 0.05 and s["rot_error_max_deg"] == pytest.approx(1.0, abs=0.05)
+
     def test_agent_scores_needs_three_matched_timestamps(self):
         t_ns, T_gt = _curve(20)
         with pytest.raises(ValueError):
