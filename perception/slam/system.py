@@ -113,11 +113,20 @@ def cut_by_border(mask: np.ndarray) -> bool:
     return box is not None and (box[0] == 0 or box[2] == 0 or box[1] == mask.shape[0] or box[3] == mask.shape[1])
 
 
-def body_covariance(ray: np.ndarray, fx: float, baseline_m: float, dsig: float, n_px: int | None = None) -> np.ndarray:
+def body_covariance(
+    ray: np.ndarray, fx: float, baseline_m: float, dsig: float, n_px: int | None = None, exact_depth: bool = False
+) -> np.ndarray:
     """World covariance of a body-fit centre seen along ``ray`` (camera to centre, world): the
     centroid's noise along the ray (position_sigma_m: stereo depth), or less for a mask of
     ``n_px`` pixels (the constants above; an unrefined mask's disparity, ``dsig`` over 0.1 px,
-    keeps at least ``dsig``), and BODY_SIGMA_M across it."""
+    keeps at least ``dsig``), and BODY_SIGMA_M across it. ``exact_depth``: the mask's depth is
+    the truth (an error-budget oracle, priors.OraclePriors), so the fit errs along the ray as
+    across it, BODY_SIGMA_M; with the stereo's noise claimed instead, the oracle's filters had
+    averaged its exact measurements as if they were stereo's, and the oracle overstated what
+    perfect target depth leaves (air-threat, GT priors, target RMSE medians of the six
+    sequences' halves 0.66 / 0.57 -> 0.37 / 0.51 m)."""
+    if exact_depth:
+        return BODY_SIGMA_M**2 * np.eye(3)
     d = float(np.linalg.norm(ray))
     u = ray / max(d, 1e-9)
     along = position_sigma_m(d, fx, baseline_m, dsig)
@@ -1242,7 +1251,8 @@ class DynamicSLAM:
             if fit is not None:
                 c = fit
                 ray = c - self.X[-1][:3, 3]
-                cov = body_covariance(ray, self.K[0, 0], self.meta.baseline_m, dsig, n_px)
+                exact = pri.target_depth_m is not None  # an oracle's true depth (priors.OraclePriors)
+                cov = body_covariance(ray, self.K[0, 0], self.meta.baseline_m, dsig, n_px, exact_depth=exact)
             elif not cfg.cut_centroids and cut_by_border(masks[tag]):
                 continue
             if track.rebased and track.filter is not None:  # (set only with rebase_var > 0)

@@ -349,6 +349,12 @@ def test_body_covariance_is_loose_along_the_ray_and_tight_across():
     looser = u @ body_covariance(ray, 381.0, 0.4, 0.5, n_px=10000) @ u
     np.testing.assert_allclose(np.sqrt(looser), position_sigma_m(50.0, 381.0, 0.4, 0.5), rtol=1e-9)
     assert looser > unrefined
+    # an oracle's true depth: the fit errs along the ray as across it, however far the target
+    far = np.array([90.0, 120.0, 0.0])  # 150 m
+    np.testing.assert_allclose(
+        body_covariance(far, 381.0, 0.4, 0.08, n_px=300, exact_depth=True), BODY_SIGMA_M**2 * np.eye(3)
+    )
+    assert u @ body_covariance(far, 381.0, 0.4, 0.08, n_px=300) @ u > 25 * BODY_SIGMA_M**2
 
 
 def test_a_confirmed_track_refuses_a_measurement_its_filter_cannot_explain():
