@@ -44,6 +44,9 @@ VARIANTS = {
     "no warped LK": ("gt", {"klt_warp": False}),
     "no point stereo": ("gt", {"point_stereo": False}),
     "no LK refinement (learned priors)": ("learned", {"klt_refine": False}),
+    # not a fair row: the GT priors and the true depth inside the targets' masks (priors.OraclePriors),
+    # what the targets' stereo costs the target RMSE; the pose still comes from the stereo pair
+    "oracle target depth (error budget)": ("oracle:target-depth", {}),
 }
 
 
@@ -261,17 +264,17 @@ def markdown(res: dict) -> str:
             L += ["", line + " (paper: 44.2 % lower than ORB-SLAM2)."]
         L += [
             "",
-            "Ablations (GT priors):",
+            "Ablations (GT priors unless named; the error budget is no fair run: it has the targets' true depth):",
             "",
-            "| variant | ATE RMSE (m) | RPE (m/m) | frames lost | SLAM frames/s |",
-            "|---|---|---|---|---|",
+            "| variant | ATE RMSE (m) | RPE (m/m) | frames lost | target RMSE (m) | SLAM frames/s |",
+            "|---|---|---|---|---|---|",
         ]
         for v, r in runs.items():
             if "agent" in r:
                 a = r["agent"]
                 L.append(
                     f"| {v} | {_f(a['ate_rmse_m'])} | {_f(a['rpe_trans_m_per_m'], '.4f')} | {a['frames_lost']} | "
-                    f"{_f(r['timing'].get('slam_fps'), '.1f')} |"
+                    f"{_f(r['targets'].get('rmse_m'))} | {_f(r['timing'].get('slam_fps'), '.1f')} |"
                 )
         if e.get("priors"):
             pr = e["priors"]

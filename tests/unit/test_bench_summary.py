@@ -2,7 +2,7 @@
 
 import pytest
 
-from eval.bench import run_bench, seed_summary
+from eval.bench import PAPER, VARIANTS, markdown, run_bench, seed_summary
 
 
 def _entry(name, ate, tgt, lost=0):
@@ -27,6 +27,25 @@ def test_seed_summary_gives_median_and_range_per_scenario():
     assert "0.006 (0.005-0.007)" in convoy and "0.400 (0.400-0.400)" in convoy
     no_imu = [line for line in lines if "| no IMU |" in line]
     assert len(no_imu) == 2 and lines.index(no_imu[0]) > lines.index(urban)  # every row, in the report's order
+
+
+def test_the_report_gives_each_rows_target_rmse_and_names_the_error_budget():
+    def run(ate, tgt):
+        return {
+            "agent": {"ate_rmse_m": ate, "frames_lost": 0, "rpe_trans_m_per_m": 0.002},
+            "targets": {"rmse_m": tgt, "moving_accuracy": 1.0, "idf1": 0.9},
+            "timing": {"slam_fps": 11.0},
+        }
+
+    budget = "oracle target depth (error budget)"
+    assert VARIANTS[budget][0] == "oracle:target-depth"  # the GT priors with the targets' true depth
+    entry = {"scenario": "air-threat", "sequence": "runs/cache/air-threat-s2-x", "frames": 60, "reused": True}
+    entry["runs"] = {"full (GT priors)": run(0.013, 0.999), budget: run(0.013, 0.317)}
+    text = markdown({"scenarios": {"air-threat": entry}, "paper": PAPER, "seconds": 1.0})
+    assert "| target RMSE (m) | SLAM frames/s |" in text
+    assert "| full (GT priors) | 0.013 | 0.0020 | 0 | 0.999 | 11.0 |" in text
+    assert f"| {budget} | 0.013 | 0.0020 | 0 | 0.317 | 11.0 |" in text
+    assert "no fair run" in text
 
 
 def test_seed_summary_is_empty_for_single_runs():
