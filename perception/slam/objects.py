@@ -99,6 +99,16 @@ def scene_flow_points(
     return world(uv0[ok], z0, T_w_c0), world(uv1[ok], z1[ok], T_w_c1)
 
 
+def flow_velocity(points: tuple[np.ndarray, np.ndarray], dt: float, max_speed: float) -> np.ndarray | None:
+    """A target's velocity (world, m/s) from its scene flow over ``dt`` s: the median, axis by
+    axis, of its points' displacements (``scene_flow_points``' (P0, P1)), or None when that is
+    faster than ``max_speed`` over the ground (m/s): the flow then carried most of the pixels off
+    the target, onto a background metres or tens of metres away."""
+    P0, P1 = points
+    v = np.median(P1 - P0, axis=0) / max(dt, 1e-9)
+    return v if np.hypot(v[0], v[1]) <= max_speed else None
+
+
 def scene_flow_moving(
     mask: np.ndarray,
     depth0: np.ndarray,

@@ -62,6 +62,7 @@ from perception.slam.objects import (
     LagSmoother,
     Tracker,
     centroid,
+    flow_velocity,
     object_motion,
     position_sigma_m,
     scene_flow_moving,
@@ -82,6 +83,8 @@ from sim.geometry import inv_T, make_T, so3_log
 REID_MAX_M = 5.0
 TRACK_SNAP_PX = 0.1  # see DynamicSLAM._track: a landmark's track goes on only this near its keypoint
 FAR_FALLBACK_INLIERS = 3  # fewer near static points than this many times min_inliers: far ones join
+# the fastest scene flow a young track's heading is taken from (SlamConfig.flow_heading_hits), m/s
+FLOW_MAX_SPEED_M_S = {"ground": 30.0, "air": 80.0}
 BODY_MAX_SHIFT_M = 3.0  # a body fit farther than this from the centroid estimate is not trusted
 # a second heading search's turn smaller than this leaves the filter's place (SlamConfig.rebase_var):
 # the old heading's fits were nearly the new one's (30 deg: the search's coarse spacing)
@@ -284,6 +287,16 @@ class SlamConfig:
     # 1.80 m (default 1.54 / 1.54 / 1.52, air-threat 3.91 / 3.92 / 3.98); GT priors convoy 0.88 ->
     # 0.86 m with 5. An innovation gate on the measurements was tried and made learned priors worse
     min_hits: int = 5
+    # a moving target's heading (its body fit's yaw) while its track has taken fewer position
+    # measurements than this: the median of its scene flow over the last frame (objects.flow_velocity)
+    # instead of its filter's velocity, which the filter has not found yet (until then the heading
+    # was screened as for a parked target, and a young moving target's fits erred along the ray by
+    # 0.5-0.8 m median against 0.14 m later). A scene flow faster than FLOW_MAX_SPEED_M_S (its flow
+    # carried the pixels onto the background) gives none. 0 = off. Session 23, GT priors, the 24
+    # sequences, target RMSE median / mean 0.402 / 0.566 -> 0.384 / 0.540 m (21 of 24 better or
+    # equal; without the speed cap 0.397 / 0.534 m, but convoy seed 14's truck, given 100-180 m/s
+    # headings, lost its track: IDF1 0.883 -> 0.783)
+    flow_heading_hits: int = 5
     # a confirmed track refuses a position measurement whose innovation exceeds this chi-square
     # value (3 dof; 0 = no gate): a mask that merged two targets or took in another one. Target RMSE
     # with learned priors, no gate / 16.3 / 30: convoy 3.47 / 2.52 / 2.71 m, urban 3.88 / 3.51 /
@@ -467,6 +480,7 @@ class SlamConfig:
             "target_lag",
             "reid_frames",
             "min_hits",
+            "flow_heading_hits",
             "target_gate",
             "min_target_px",
             "imu_gate_px",
@@ -600,6 +614,7 @@ class DynamicSLAM:
         self.offsets = load_offsets(self.cfg.class_offsets) if self.cfg.class_offsets else {}
         self.templates = load_templates(self.cfg.body_templates) if self.cfg.body_templates else {}
         self.body_fits = 0  # target measurements placed by the body fit
+        self.flow_velocity: dict[int, np.ndarray | None] = {}  # young track id -> its last scene flow's velocity
         self.gated = 0  # position measurements refused by the innovation gate
         self.flips = 0  # settled headings turned half round by the views since (flip_views)
         self.researched = 0  # settled headings a search on a grown mask changed (research_growth)
@@ -1210,6 +1225,12 @@ class DynamicSLAM:
                 )  # fmt: skip
                 if m is not None:
                     self.moving[track.id].append(bool(m))
+                if m and track.hits < cfg.flow_heading_hits:
+                    air = track.class_id in fmt.AIRCRAFT_CLASSES
+                    v = flow_velocity(pts, dt, FLOW_MAX_SPEED_M_S["air" if air else "ground"])
+                    self.flow_velocity[track.id] = v
+                else:
+                    self.flow_velocity.pop(track.id, None)
                 if m and cfg.object_motion:
                     self.object_velocity[track.id] = self._object_velocity(pts, dt)
         if cfg.object_motion and self.window is not None and k > 1:  # the window's refined motions win
@@ -1238,6 +1259,9 @@ class DynamicSLAM:
             tests = self.moving.get(track.id, [])
             moving = int(sum(tests[-3:]) * 2 > len(tests[-3:])) if tests else 0
             vel = track.filter.velocity if (track.filter is not None and moving) else None
+            fv = self.flow_velocity.get(track.id) if moving else None
+            if fv is not None and track.hits < cfg.flow_heading_hits:
+                vel = fv  # a young track's filter has no velocity yet: its scene flow's (flow_heading_hits)
             if self.offsets:
                 c = corrected_centre(c, track.class_id, self.offsets, vel, self.X[-1][:3, 3])
             dist = float(np.linalg.norm(c - self.X[-1][:3, 3]))

@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from perception.slam.objects import CVFilter, LagSmoother, Track
+from perception.slam.objects import CVFilter, LagSmoother, Track, flow_velocity
 from perception.slam.system import DynamicSLAM, SlamConfig
 
 
@@ -315,7 +315,7 @@ def test_only_confirmed_tracks_reach_the_map_and_the_online_estimate(tmp_path):
 def test_negative_target_settings_are_refused_with_the_setting_named():
     import pytest
 
-    for name in ("target_lag", "reid_frames", "min_hits", "rebase_var"):
+    for name in ("target_lag", "reid_frames", "min_hits", "flow_heading_hits", "rebase_var"):
         with pytest.raises(ValueError, match=name):
             SlamConfig(**{name: -1}).resolved()
     for name, bad in (("target_gate", -1.0), ("body_yaws", 0)):
@@ -380,6 +380,45 @@ def test_a_confirmed_track_refuses_a_measurement_its_filter_cannot_explain():
             assert tr.hits == 10
         else:
             assert tr.hits == 11 and tr.filter.position[2] > 30.0
+
+
+def test_flow_velocity_is_the_median_scene_flow_and_refuses_one_carried_off_the_target():
+    rng = np.random.default_rng(3)
+    P0 = rng.normal(size=(200, 3)) + [0.0, 0.0, 30.0]
+    P1 = P0 + [0.8, -0.3, 0.05]  # 0.1 s: 8 m/s, -3 m/s
+    off = rng.random(200) < 0.3  # 30 % of the pixels carried onto a background 40-60 m behind
+    P1[off] += np.column_stack([np.zeros(off.sum()), np.zeros(off.sum()), rng.uniform(40, 60, off.sum())])
+    np.testing.assert_allclose(flow_velocity((P0, P1), 0.1, 30.0), [8.0, -3.0, 0.5], atol=1e-9)
+    P1[: int(0.7 * 200)] += [20.0, 0.0, 0.0]  # most of them: 200 m/s over the ground
+    assert flow_velocity((P0, P1), 0.1, 30.0) is None
+
+
+def test_a_young_moving_tracks_heading_comes_from_its_scene_flow():
+    """A truck 30 m ahead drives 1 m to the right in 0.1 s. Its track has one measurement, so its
+    filter has no velocity yet: the body fit gets the scene flow's velocity (flow_heading_hits)
+    to head it, not the filter's zero; with flow_heading_hits 0 it gets the filter's."""
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    P0, P1 = np.array([0.0, 0.0, 30.0]), np.array([1.0, 0.0, 30.0])
+    m0, m1 = _mask_at(K, P0, half=10), _mask_at(K, P1, half=10)
+    flow = np.zeros((240, 320, 2), np.float32)
+    flow[m0, 0] = K[0, 0] * (P1[0] - P0[0]) / P0[2]  # 13.3 px to the right
+    for hits, expect in ((5, [10.0, 0.0, 0.0]), (0, [0.0, 0.0, 0.0])):
+        slam = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", body_templates="", flow_heading_hits=hits))
+        slam.X, slam.t_ns = [np.eye(4), np.eye(4)], [0, 100_000_000]
+        tr = _lost_track(slam, 1, 8, P0, [0.0, 0.0, 0.0], last_frame=0, t=0.0)
+        tr.hits, tr.last_mask = 1, m0
+        slam.moving[1] = []
+        slam.assoc = {0: {5: tr}}
+        seen = []
+        slam._body = lambda track, mask, depth, c, vel, *a, seen=seen: seen.append(vel)  # the heading's velocity
+        slam._masks, slam._refined = {5: m1}, {5}
+        prev = {"labels": np.where(m0, 5, 0), "flow": flow, "depth": np.where(m0, 30.0, 0.0).astype(np.float32)}
+        pri = SimpleNamespace(detections=[{"id": 5, "class_id": 8}])
+        slam._objects(1, pri, np.where(m1, 5, 0), np.where(m1, 30.0, 0.0).astype(np.float32), prev)
+        assert slam.moving[1] == [True]
+        (vel,) = seen
+        np.testing.assert_allclose(vel, expect, atol=1e-6)
 
 
 def test_a_mask_too_small_to_place_gives_no_measurement_but_keeps_its_vote():
