@@ -1275,7 +1275,7 @@ class DynamicSLAM:
             if fit is not None:
                 c = fit
                 ray = c - self.X[-1][:3, 3]
-                exact = pri.target_depth_m is not None  # an oracle's true depth (priors.OraclePriors)
+                exact = getattr(pri, "target_depth_m", None) is not None  # an oracle's true depth (OraclePriors)
                 cov = body_covariance(ray, self.K[0, 0], self.meta.baseline_m, dsig, n_px, exact_depth=exact)
             elif not cfg.cut_centroids and cut_by_border(masks[tag]):
                 continue
