@@ -213,6 +213,21 @@ class SlamConfig:
     flip_views: int = 4
     flip_margin: float = 0.1
     flip_max_cost: float = 1.0
+    # the same check also fits the heading mirrored in the vertical plane across the view's ray
+    # (2 psi + pi - yaw, psi the ray's azimuth): a far or small body seen nearly nose- or tail-on
+    # casts nearly the same silhouette both ways, and its stereo cannot tell near end from far, but
+    # the mirrored body's centre is metres along the ray from the true one. When its mean cost over
+    # the last flip_views views is lower by reflect_margin (and lower than the half turn's, when
+    # both are), the heading takes the latest view's mirror. Session 24, GT priors, the 24
+    # sequences (`python -m eval.sweep --seqs runs/evalset/* runs/holdout/*`), target RMSE median /
+    # mean 0.384 / 0.540 -> 0.384 / 0.535 m: air-threat seed 11 1.018 -> 0.898 m (its hovering
+    # helicopter at 120 m 1.95 -> 1.60 m; its launcher, mirrored too, 0.12 -> 0.21 m), urban seed
+    # 12 0.204 -> 0.200, urban seed 3 0.939 -> 0.961 m (a parked truck at 55 m 1.82 -> 1.89 m), the
+    # rest unchanged (air-threat median 1.025 -> 0.965 m). With
+    # flip_margin's 0.1 instead: urban seed 10's parked truck at 70 m was mirrored wrongly, 0.354 ->
+    # 0.601 m (the 24: 0.427 / 0.544 m). It costs one more fit per settled parked target and frame
+    flip_reflect: bool = True
+    reflect_margin: float = 0.2
     # a parked tank (bodies.SLEWING_CLASSES) keeps voting its front with its gun's direction in
     # every view after the search settled its heading (bodies.slew_direction, as during the
     # search), and its heading turns round when the votes' sum points more than 120 deg from it
@@ -490,6 +505,7 @@ class SlamConfig:
             "static_lag",
             "flip_views",
             "flip_margin",
+            "reflect_margin",
             "tank_front_cos",
             "research_growth",
             "research_growth_tank",
@@ -617,6 +633,7 @@ class DynamicSLAM:
         self.flow_velocity: dict[int, np.ndarray | None] = {}  # young track id -> its last scene flow's velocity
         self.gated = 0  # position measurements refused by the innovation gate
         self.flips = 0  # settled headings turned half round by the views since (flip_views)
+        self.reflected = 0  # of those, the ones mirrored across the ray instead (flip_reflect)
         self.researched = 0  # settled headings a search on a grown mask changed (research_growth)
         self.rebased = 0  # of those, the ones whose filters forgot their places (rebase_var)
         self._t_s = 0.0  # this frame's time since the first (s)
@@ -1413,16 +1430,30 @@ class DynamicSLAM:
             and track.class_id not in SLEWING_CLASSES
         ):
             alt = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (track.yaw + np.pi,))
+            ref = None
+            if self.cfg.flip_reflect and alt is not None:
+                # the heading mirrored in the plane across this view's ray (reflect_margin)
+                ray = fit.centre - self.X[-1][:3, 3]
+                mirrored = 2 * np.arctan2(ray[1], ray[0]) + np.pi - track.yaw
+                ref = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (mirrored,))
             if alt is not None:
                 n = self.cfg.flip_views
-                track.flip = [*track.flip, (fit.cost, alt.cost)][-n:]  # the last n views
+                row = (fit.cost, alt.cost, ref.cost if ref is not None else np.inf)
+                track.flip = [*track.flip, row][-n:]  # the last n views
                 if len(track.flip) == n:
-                    main, half = np.mean(track.flip, axis=0)
-                    if main < self.cfg.flip_max_cost and half < main - self.cfg.flip_margin:
-                        track.yaw = float((track.yaw + np.pi) % (2 * np.pi))
+                    main, half, other = np.mean(track.flip, axis=0)
+                    turn = half < main - self.cfg.flip_margin
+                    reflect = ref is not None and other < main - self.cfg.reflect_margin
+                    if main < self.cfg.flip_max_cost and (turn or reflect):
+                        if turn and not (reflect and other < half):
+                            track.yaw = float((track.yaw + np.pi) % (2 * np.pi))
+                            fit = alt
+                        else:
+                            track.yaw = float(ref.yaw % (2 * np.pi))
+                            fit = ref
+                            self.reflected += 1
                         track.flip = []
                         self.flips += 1
-                        fit = alt
         if (
             fit is not None
             and self.cfg.tank_front_votes
@@ -1532,6 +1563,7 @@ class DynamicSLAM:
             "target_body_fits": self.body_fits,
             "target_measurements_gated": self.gated,
             "target_headings_turned": self.flips,
+            "target_headings_mirrored": self.reflected,
             "target_headings_searched_again": self.researched,
             "target_places_forgotten": self.rebased,
             "timing": {"slam_fps": result["fps"], "seconds": result["seconds"], "per_stage_ms": timing},
