@@ -225,9 +225,13 @@ class SlamConfig:
     # 12 0.204 -> 0.200, urban seed 3 0.939 -> 0.961 m (a parked truck at 55 m 1.82 -> 1.89 m), the
     # rest unchanged (air-threat median 1.025 -> 0.965 m). With
     # flip_margin's 0.1 instead: urban seed 10's parked truck at 70 m was mirrored wrongly, 0.354 ->
-    # 0.601 m (the 24: 0.427 / 0.544 m). It costs one more fit per settled parked target and frame
+    # 0.601 m (the 24: 0.427 / 0.544 m). Only from reflect_min_range_m away: nearer, the stereo
+    # tells a body's near end from its far one (the 24's mirrors all came at 55-120 m), and the
+    # check's fit cost 20 ms a frame on the endurance run (body fit 42 -> 63 ms, `python -m
+    # eval.slam_bench --limit 300`, 8.0 -> 6.5-7.0 frames/s on an AMD EPYC 2-core box)
     flip_reflect: bool = True
     reflect_margin: float = 0.2
+    reflect_min_range_m: float = 50.0
     # a parked tank (bodies.SLEWING_CLASSES) keeps voting its front with its gun's direction in
     # every view after the search settled its heading (bodies.slew_direction, as during the
     # search), and its heading turns round when the votes' sum points more than 120 deg from it
@@ -506,6 +510,7 @@ class SlamConfig:
             "flip_views",
             "flip_margin",
             "reflect_margin",
+            "reflect_min_range_m",
             "tank_front_cos",
             "research_growth",
             "research_growth_tank",
@@ -1431,9 +1436,9 @@ class DynamicSLAM:
         ):
             alt = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (track.yaw + np.pi,))
             ref = None
-            if self.cfg.flip_reflect and alt is not None:
+            ray = fit.centre - self.X[-1][:3, 3]
+            if self.cfg.flip_reflect and alt is not None and np.linalg.norm(ray) >= self.cfg.reflect_min_range_m:
                 # the heading mirrored in the plane across this view's ray (reflect_margin)
-                ray = fit.centre - self.X[-1][:3, 3]
                 mirrored = 2 * np.arctan2(ray[1], ray[0]) + np.pi - track.yaw
                 ref = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (mirrored,))
             if alt is not None:

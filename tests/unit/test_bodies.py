@@ -411,27 +411,29 @@ def test_a_settled_heading_turns_round_when_the_views_say_so(turned):
     assert slam.flips == (1 if turned else 0)
 
 
-@pytest.mark.parametrize("mirrored, reflect", [(True, True), (False, True), (True, False)])
-def test_a_settled_heading_mirrored_across_the_ray_is_mirrored_back_by_the_views(mirrored, reflect):
+@pytest.mark.parametrize(
+    "mirrored, reflect, min_range", [(True, True, 0), (False, True, 0), (True, False, 0), (True, True, 30)]
+)
+def test_a_settled_heading_mirrored_across_the_ray_is_mirrored_back_by_the_views(mirrored, reflect, min_range):
     """A heading mirrored in the vertical plane across the view's ray casts nearly the same
     silhouette, but puts the body's near end far and its centre metres along the ray. Settled so,
     the later views' fits of the mirror explain the masks better (SlamConfig flip_reflect,
     reflect_margin) and the heading takes the mirror, within the views' change of azimuth; settled
-    right, it stays; without the check, the mirrored heading stays."""
+    right, it stays. Without the check, or with the body (25 m away) nearer than
+    reflect_min_range_m, the mirrored heading stays."""
     yaw = 0.6
     T0 = _camera(pos=(0.0, 0.0, 2.0))
     ray = CENTRE - T0[:3, 3]
     wrong = 2 * np.arctan2(ray[1], ray[0]) + np.pi - yaw
-    slam, tr = _parked_track(
-        8, _cab_template(), wrong if mirrored else yaw, flip_views=4, research_growth=0, flip_reflect=reflect
-    )
+    cfg = dict(flip_views=4, research_growth=0, flip_reflect=reflect, reflect_min_range_m=min_range)
+    slam, tr = _parked_track(8, _cab_template(), wrong if mirrored else yaw, **cfg)
     for k in range(8):
         T = _camera(pos=(0.0, -0.3 * k, 2.0))  # the agent drives by
         slam.X = [T]
         mask, depth = _cab_view(T, yaw)
         assert slam._body(tr, mask, depth, START, None, static=True) is not None
     off = abs(np.angle(np.exp(1j * (tr.yaw - yaw))))
-    if mirrored and not reflect:
+    if mirrored and not (reflect and min_range < 25):
         assert off > np.radians(60) and slam.reflected == 0
     else:
         assert off < np.radians(10), np.degrees(tr.yaw)

@@ -549,8 +549,8 @@ def test_target_filter_settings_are_checked():
     ):
         with pytest.raises(ValueError, match=name):
             SlamConfig(**{name: 0.0}).resolved()
-    negative = ("static_lag", "flip_views", "flip_margin", "reflect_margin", "research_growth", "research_growth_tank")
-    for name in negative:
+    negative = ("static_lag", "flip_views", "flip_margin", "reflect_margin", "reflect_min_range_m")
+    for name in (*negative, "research_growth", "research_growth_tank"):
         with pytest.raises(ValueError, match=name):
             SlamConfig(**{name: -1}).resolved()
     f = CVFilter(np.zeros(3), 1.0, accel_sigma=3.0, speed_sigma=12.0)
