@@ -415,17 +415,29 @@ def _huber_w(r: np.ndarray, k: float) -> np.ndarray:
     return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
 
 
-def _nearest(on: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Row and column of the nearest `on` cell for every cell of a small boolean grid."""
+def _nearest(on: np.ndarray, at: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column of the nearest `on` cell for every cell of a small boolean grid (or only for
+    the cells of the boolean grid ``at``, in their row-major order)."""
     src = np.where(on, 0, 255).astype(np.uint8)
     _, lab = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
-    ys, xs = np.nonzero(on)
-    ry = np.zeros(lab.max() + 1, np.int64)
-    rx = np.zeros(lab.max() + 1, np.int64)
-    # labels of the zero pixels are numbered in row-major order of the zero pixels
-    order = lab[ys, xs]
-    ry[order], rx[order] = ys, xs
-    return ry[lab], rx[lab]
+    cells = np.flatnonzero(on)
+    # each `on` cell's label (they are numbered in row-major order, but this does not rely on it)
+    where = np.zeros(lab.max() + 1, np.int64)
+    where[lab.ravel()[cells]] = cells
+    flat = where[lab[at] if at is not None else lab]
+    return np.divmod(flat, on.shape[1])
+
+
+def _median(a: np.ndarray) -> float:
+    """np.median of a non-empty 1-D float array without NaNs (the same value, a third the cost)."""
+    n = len(a)
+    if n % 2:
+        return float(np.partition(a, n // 2)[n // 2])
+    lo, hi = np.partition(a, (n // 2 - 1, n // 2))[n // 2 - 1 : n // 2 + 1]
+    return float((lo + hi) / 2)
+
+
+_K3 = np.ones((3, 3), np.uint8)
 
 
 class _Scene:
@@ -473,27 +485,36 @@ class _Scene:
         if self.nM < 3:
             self.ok = False
             return
-        self.nearM = _nearest(self.M)
+        ny, nx = _nearest(self.M)
         cy, cx = np.mgrid[0:hc, 0:wc]
         self.cy, self.cx = cy, cx
+        # per cell, the step to the nearest target cell, and where free space may be carved
+        self.toM_y, self.toM_x = cy - ny, cx - nx
+        self.carvable = ~self.M & (self.Db >= 0)
 
     def render(self, P_w: np.ndarray) -> np.ndarray:
         """Front depth of the points per cell (inf where none), holes of one cell closed."""
         return self.render_cam((P_w - self.T[:3, 3]) @ self.T[:3, :3])
 
-    def render_cam(self, Pc: np.ndarray, far_first: bool = False) -> np.ndarray:
+    def render_cam(self, Pc: np.ndarray, far_first: bool = False, covered: bool = False) -> np.ndarray:
         """render() of points already in the camera frame; ``far_first``: they come in order of
-        falling depth already (the z-buffer then needs no sort)."""
+        falling depth already (the z-buffer then needs no sort); ``covered``: only where the depth
+        is finite (the cells the points cover, holes closed)."""
         z = Pc[:, 2]
-        zs = np.where(z > 1e-6, z, np.nan)
-        u = self.K[0, 0] * Pc[:, 0] / zs + self.K[0, 2]
-        v = self.K[1, 1] * Pc[:, 1] / zs + self.K[1, 2]
-        ok = np.isfinite(u) & (z > 0.1)
-        ci = np.floor((u[ok] - self.x0 + 0.5) / self.g).astype(np.int64)
-        ri = np.floor((v[ok] - self.y0 + 0.5) / self.g).astype(np.int64)
+        if far_first and len(z) and z[-1] > 0.1:  # the nearest is in front: all are
+            u = self.K[0, 0] * Pc[:, 0] / z + self.K[0, 2]
+            v = self.K[1, 1] * Pc[:, 1] / z + self.K[1, 2]
+        else:
+            zs = np.where(z > 1e-6, z, np.nan)
+            u = self.K[0, 0] * Pc[:, 0] / zs + self.K[0, 2]
+            v = self.K[1, 1] * Pc[:, 1] / zs + self.K[1, 2]
+            ok = np.isfinite(u) & (z > 0.1)
+            u, v, z = u[ok], v[ok], z[ok]
+        ci = np.floor((u - self.x0 + 0.5) / self.g).astype(np.int64)
+        ri = np.floor((v - self.y0 + 0.5) / self.g).astype(np.int64)
         inside = (ci >= 0) & (ci < self.wc) & (ri >= 0) & (ri < self.hc)
         Z = np.full(self.hc * self.wc, np.inf, np.float64)
-        idx, zi = ri[inside] * self.wc + ci[inside], z[ok][inside]
+        idx, zi = ri[inside] * self.wc + ci[inside], z[inside]
         # the z-buffer: written far to near, each cell keeps the last, nearest write (the same as
         # np.minimum.at, 3x faster; numpy assigns repeated indices in order)
         if far_first:
@@ -502,10 +523,16 @@ class _Scene:
             o = np.argsort(zi)[::-1]
             Z[idx[o]] = zi[o]
         Z = Z.reshape(self.hc, self.wc)
-        filled = cv2.erode(np.where(np.isfinite(Z), Z, 1e6).astype(np.float32), np.ones((3, 3), np.uint8))
         C = np.isfinite(Z)
-        closed = cv2.morphologyEx(C.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)).astype(bool)
-        return np.where(C, Z, np.where(closed, filled, np.inf))
+        # holes of one cell closed, with the nearest depth round them
+        closed = cv2.morphologyEx(C.view(np.uint8), cv2.MORPH_CLOSE, _K3).view(bool)
+        if covered:
+            return closed | C
+        holes = closed & ~C
+        if holes.any():
+            filled = cv2.erode(np.where(C, Z, 1e6).astype(np.float32), _K3)
+            Z[holes] = filled[holes]
+        return Z
 
 
 def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters: int, tol_m: float = 0.02) -> BodyFit:
@@ -534,24 +561,23 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
         # hold the occupied body
         if S is not None and (swept is None or np.linalg.norm(c - c_swept) > m_per_cell):
             swept, c_swept = (
-                np.isfinite(scene.render_cam(Sc + (c - t_wc) @ R_wc, far_first=True)),
+                scene.render_cam(Sc + (c - t_wc) @ R_wc, far_first=True, covered=True),
                 c.copy(),
             )  # re-drawn per cell moved
         E = C if S is None else C | swept
         uncovered = M & ~E
         touched = bool((M & C).any())
-        free = C & ~M & (scene.Db >= 0) & (scene.Db > Z + CARVE_MARGIN_M)
+        free = C & scene.carvable & (scene.Db > Z + CARVE_MARGIN_M)
         both = scene.Mz & C
         # silhouette: pull toward uncovered target cells, push out of free space (camera x right, y down)
         rx, ry = [], []
         if uncovered.any() and E.any():
-            ny, nx = _nearest(E)
-            rx.append((scene.cx - nx)[uncovered])
-            ry.append((scene.cy - ny)[uncovered])
+            ny, nx = _nearest(E, uncovered)
+            rx.append(scene.cx[uncovered] - nx)
+            ry.append(scene.cy[uncovered] - ny)
         if free.any():
-            ny, nx = scene.nearM
-            rx.append(-(scene.cx - nx)[free])
-            ry.append(-(scene.cy - ny)[free])
+            rx.append(-scene.toM_x[free])
+            ry.append(-scene.toM_y[free])
         dxy = np.zeros(2)
         nsil = 0
         if rx:
@@ -565,7 +591,7 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
         dz, rd = 0.0, np.zeros(0)
         if both.any():
             rd = (scene.Dm - Z)[both]
-            w = _huber_w(rd - np.median(rd), 0.5)
+            w = _huber_w(rd - _median(rd), 0.5)
             dz = float((w * rd).sum() / w.sum())
         cost = nsil / scene.nM + (float(np.sqrt(np.mean(rd**2))) if len(rd) else 1.0) / max(tpl.radius_m, 1.0)
         # one Gauss-Newton step on the groups' means: the silhouette moves the body across the view

@@ -25,6 +25,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment  # here, not in the first frame's timing (1 s)
 
 from perception.slam.frontend import sample_flow
 from perception.stereo.refine import bbox
@@ -368,10 +369,13 @@ class LagSmoother:
 
 def warp_mask(mask: np.ndarray, flow: np.ndarray) -> np.ndarray:
     """The mask moved forward by its flow (nearest pixel), for association with frame k."""
-    ys, xs = np.nonzero(mask)
     out = np.zeros_like(mask)
-    if not len(xs):
+    box = bbox(mask)
+    if box is None:
         return out
+    y0, y1, x0, x1 = box  # its pixels found in its bounding box (a 640x480 mask's nonzero: ~1 ms)
+    ys, xs = np.nonzero(mask[y0:y1, x0:x1])
+    ys, xs = ys + y0, xs + x0
     f = flow[ys, xs]
     u = np.clip(np.rint(xs + f[:, 0]).astype(int), 0, mask.shape[1] - 1)
     v = np.clip(np.rint(ys + f[:, 1]).astype(int), 0, mask.shape[0] - 1)
@@ -390,8 +394,6 @@ class Tracker:
         self.max_gap = max_gap
 
     def associate(self, frame: int, masks: dict[int, np.ndarray], flow_prev: np.ndarray | None) -> dict[int, Track]:
-        from scipy.optimize import linear_sum_assignment
-
         live = [t for t in self.tracks.values() if frame - t.last_frame <= self.max_gap and t.last_mask is not None]
         tags = list(masks)
         M = np.zeros((len(tags), len(live)))

@@ -354,6 +354,52 @@ def test_the_scene_z_buffer_keeps_the_nearest_point_of_each_cell():
     shift = np.array([0.4, -0.2, 0.7])
     np.testing.assert_array_equal(scene.render_cam(Ps + shift, far_first=True), scene.render_cam(Pc + shift))
 
+    # covered=True: just where the depth is finite, one-cell holes closed
+    np.testing.assert_array_equal(scene.render_cam(Ps, far_first=True, covered=True), np.isfinite(Z))
+
+
+def test_a_one_cell_hole_in_the_rendered_body_takes_its_nearest_neighbours_depth():
+    from perception.slam.bodies import _Scene
+
+    mask, depth, T = _view(CENTRE, 0.3)
+    scene = _Scene(mask, depth, K, T, 4.0, VOXEL * CELL_VOXELS)
+    # one point per cell centre of a 5 x 5 block, depths rising to the right, the middle one left out
+    rows, cols = np.mgrid[4:9, 4:9]
+    z = 30.0 + 0.1 * cols
+    keep = ~((rows == 6) & (cols == 6))
+    u = scene.x0 + cols * scene.g - 0.5 + scene.g / 2
+    v = scene.y0 + rows * scene.g - 0.5 + scene.g / 2
+    Pc = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], -1)[keep]
+    Z = scene.render_cam(Pc)
+    assert np.isfinite(Z).sum() == 25  # the hole is closed, nothing outside the block is
+    assert Z[6, 6] == pytest.approx(30.0 + 0.1 * 5, abs=1e-5)  # the nearest of its 8 neighbours
+    np.testing.assert_allclose(Z[4:9, 4:9][keep], z[keep], rtol=1e-12)
+
+
+def test_the_nearest_cell_is_an_on_cell_about_as_near_as_the_exact_one():
+    """_nearest's approximate (5x5 chamfer) distance transform: every cell gets an `on` cell at
+    most 5 % farther than the nearest one, and ``at`` gives the same cells for a subset."""
+    from perception.slam.bodies import _median, _nearest
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        on = rng.random((int(rng.integers(5, 30)), int(rng.integers(5, 30)))) < rng.uniform(0.02, 0.5)
+        if not on.any():
+            continue
+        ny, nx = _nearest(on)
+        assert on[ny, nx].all()
+        cy, cx = np.mgrid[0 : on.shape[0], 0 : on.shape[1]]
+        oy, ox = np.nonzero(on)
+        exact = np.hypot(cy[..., None] - oy, cx[..., None] - ox).min(-1)
+        assert (np.hypot(cy - ny, cx - nx) <= 1.05 * exact + 1e-9).all()
+        at = rng.random(on.shape) < 0.3
+        sy, sx = _nearest(on, at)
+        np.testing.assert_array_equal(sy, ny[at])
+        np.testing.assert_array_equal(sx, nx[at])
+    for n in range(1, 30):  # and the fit's median is numpy's, odd and even counts
+        a = rng.normal(size=n)
+        assert _median(a) == np.median(a)
+
 
 # a truck-like body that is not the same after a half turn: a low box and a taller cab at its front
 LOW = (np.array([0.0, 0.0, 0.0]), np.array([3.0, 1.2, 0.8]))

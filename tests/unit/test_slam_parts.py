@@ -147,6 +147,21 @@ def test_tracker_keeps_ids_through_motion():
     assert third[1].id not in (first[1].id, first[2].id)
 
 
+def test_warp_mask_moves_each_pixel_by_its_flow_and_clips_at_the_border():
+    from perception.slam.objects import warp_mask
+
+    m = np.zeros((30, 40), bool)
+    m[5:9, 30:38] = True
+    m[20, 2] = True
+    flow = np.zeros((30, 40, 2), np.float32)
+    flow[..., 0], flow[..., 1] = 4.4, -1.6  # rounds to (+4, -2)
+    ref = np.zeros_like(m)
+    ref[3:7, 34:40] = True  # the columns past the border land on the last one
+    ref[18, 6] = True
+    np.testing.assert_array_equal(warp_mask(m, flow), ref)
+    assert not warp_mask(np.zeros_like(m), flow).any()
+
+
 def _scenario_imu(scenario, runner, t_end, hz=200.0):
     t = np.arange(0, t_end + 1e-9, 1 / hz)
     w = np.array([runner.actualAngularVelocity(x) for x in t])
