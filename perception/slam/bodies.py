@@ -55,6 +55,7 @@ import cv2
 import numpy as np
 
 from perception.slam.objects import _nonzero
+from perception.stereo.refine import median1d
 from sim.geometry import rpy_to_rot
 
 DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "assets" / "models" / "target_templates.json"
@@ -428,15 +429,6 @@ def _nearest(on: np.ndarray, at: np.ndarray | None = None) -> tuple[np.ndarray, 
     return np.divmod(flat, on.shape[1])
 
 
-def _median(a: np.ndarray) -> float:
-    """np.median of a non-empty 1-D float array without NaNs (the same value, a third the cost)."""
-    n = len(a)
-    if n % 2:
-        return float(np.partition(a, n // 2)[n // 2])
-    lo, hi = np.partition(a, (n // 2 - 1, n // 2))[n // 2 - 1 : n // 2 + 1]
-    return float((lo + hi) / 2)
-
-
 _K3 = np.ones((3, 3), np.uint8)
 
 
@@ -591,7 +583,7 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
         dz, rd = 0.0, np.zeros(0)
         if both.any():
             rd = (scene.Dm - Z)[both]
-            w = _huber_w(rd - _median(rd), 0.5)
+            w = _huber_w(rd - median1d(rd), 0.5)
             dz = float((w * rd).sum() / w.sum())
         cost = nsil / scene.nM + (float(np.sqrt(np.mean(rd**2))) if len(rd) else 1.0) / max(tpl.radius_m, 1.0)
         # one Gauss-Newton step on the groups' means: the silhouette moves the body across the view

@@ -62,6 +62,16 @@ def gray(img: np.ndarray) -> np.ndarray:
     return g.astype(np.float32)
 
 
+def median1d(a: np.ndarray) -> np.floating:
+    """np.median of a non-empty 1-D float array without NaNs: the same value, of a's dtype, at a
+    third of the cost (np.median's checks and copies dominate on the few hundred values here)."""
+    n = len(a)
+    if n % 2:
+        return np.partition(a, n // 2)[n // 2]
+    lo, hi = np.partition(a, (n // 2 - 1, n // 2))[n // 2 - 1 : n // 2 + 1]
+    return (lo + hi) / 2
+
+
 class ObjectStereo:
     """Per-mask disparity planes on one rectified pair (grey float32 images)."""
 
@@ -148,7 +158,7 @@ class ObjectStereo:
             Gv = cv2.remap(self.Rx, mx[None], my, cv2.INTER_LINEAR)[0]
             r = r[inside]
             J = -Gv[inside, None] * A[inside]
-            scale = 1.4826 * np.median(np.abs(r)) + 1e-3
+            scale = 1.4826 * median1d(np.abs(r)) + 1e-3
             w = 1.0 / (1.0 + (r / (p.cauchy_k * scale)) ** 2)  # Cauchy
             H = (J * w[:, None]).T @ J
             ev = np.linalg.eigvalsh(H)

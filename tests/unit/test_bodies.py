@@ -379,7 +379,7 @@ def test_a_one_cell_hole_in_the_rendered_body_takes_its_nearest_neighbours_depth
 def test_the_nearest_cell_is_an_on_cell_about_as_near_as_the_exact_one():
     """_nearest's approximate (5x5 chamfer) distance transform: every cell gets an `on` cell at
     most 5 % farther than the nearest one, and ``at`` gives the same cells for a subset."""
-    from perception.slam.bodies import _median, _nearest
+    from perception.slam.bodies import _nearest
 
     rng = np.random.default_rng(3)
     for _ in range(50):
@@ -396,9 +396,6 @@ def test_the_nearest_cell_is_an_on_cell_about_as_near_as_the_exact_one():
         sy, sx = _nearest(on, at)
         np.testing.assert_array_equal(sy, ny[at])
         np.testing.assert_array_equal(sx, nx[at])
-    for n in range(1, 30):  # and the fit's median is numpy's, odd and even counts
-        a = rng.normal(size=n)
-        assert _median(a) == np.median(a)
 
 
 # a truck-like body that is not the same after a half turn: a low box and a taller cab at its front

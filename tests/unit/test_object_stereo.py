@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 
-from perception.stereo.refine import ObjectStereo, refine_mask_depth, refine_point_depth
+from perception.stereo.refine import ObjectStereo, median1d, refine_mask_depth, refine_point_depth
 from perception.stereo.sgm import SGMStereo
 
 
@@ -126,3 +126,11 @@ def test_phase_bias_bins_the_error_by_the_disparitys_fraction_and_mask_size():
         assert abs(b["median_px"] - 0.08 * (mid - 0.5)) < 1e-9
     assert phase_bias([(100, 2.25, 0.01)]) == [{"masks": "small", "frac": (0.2, 0.3), "n": 1, "median_px": 0.01}]
     assert phase_bias([]) == []
+
+
+def test_the_fits_median_is_numpys_for_odd_and_even_counts_and_keeps_the_dtype():
+    rng = np.random.default_rng(5)
+    for n in range(1, 30):
+        for a in (rng.normal(size=n), rng.normal(size=n).astype(np.float32)):
+            m = median1d(a)
+            assert m == np.median(a) and m.dtype == np.median(a).dtype
