@@ -223,12 +223,14 @@ class SlamConfig:
     # mean 0.384 / 0.540 -> 0.384 / 0.535 m: air-threat seed 11 1.018 -> 0.898 m (its hovering
     # helicopter at 120 m 1.95 -> 1.60 m; its launcher, mirrored too, 0.12 -> 0.21 m), urban seed
     # 12 0.204 -> 0.200, urban seed 3 0.939 -> 0.961 m (a parked truck at 55 m 1.82 -> 1.89 m), the
-    # rest unchanged (air-threat median 1.025 -> 0.965 m). With
-    # flip_margin's 0.1 instead: urban seed 10's parked truck at 70 m was mirrored wrongly, 0.354 ->
-    # 0.601 m (the 24: 0.427 / 0.544 m). Only from reflect_min_range_m away: nearer, the stereo
-    # tells a body's near end from its far one (the 24's mirrors all came at 55-120 m), and the
-    # check's fit cost 20 ms a frame on the endurance run (body fit 42 -> 63 ms, `python -m
-    # eval.slam_bench --limit 300`, 8.0 -> 6.5-7.0 frames/s on an AMD EPYC 2-core box)
+    # rest unchanged (air-threat median 1.025 -> 0.965 m). With flip_margin's 0.1 instead: urban
+    # seed 10's parked truck at 70 m was mirrored wrongly, 0.354 -> 0.601 m (the 24: 0.427 / 0.544
+    # m). Only from reflect_min_range_m away: nearer, the stereo tells a body's near end from its
+    # far one (the 24's mirrors all came at 55-120 m), and without the limit the mirror's fit cost
+    # ~20 ms a frame on the endurance run (session 24, a busier machine); with it, `python -m
+    # eval.slam_bench --limit 300`, three runs in turn (session 25): body fit 20.4 / 21.1 / 24.1
+    # ms against 20.0 / 18.8 / 20.5 with the check off, 16.1 / 16.1 / 14.6 against 14.3 / 15.3 /
+    # 14.5 frames/s
     flip_reflect: bool = True
     reflect_margin: float = 0.2
     reflect_min_range_m: float = 50.0
