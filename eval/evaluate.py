@@ -92,7 +92,7 @@ def score_run(seq: fmt.Sequence, run: fmt.Run) -> dict:
     est = run.targets()
     if len(est["frame"]) and (est["frame"].max() >= seq.n or est["frame"].min() < 0):
         raise EvalError(f"{run.root / 'targets.csv'}: frames outside 0..{seq.n - 1}")
-    targets = target_scores(seq.objects(), est, T_targets)
+    targets = target_scores(seq.objects(), est, T_targets, cam_positions=seq.T_world_cam0[:, :3, 3])
     return {"agent": agent, "targets": targets, "T_gt_est": T_gt_est.tolist(), "T_gt_est_targets": T_targets.tolist()}
 
 
@@ -140,6 +140,7 @@ def format_report(r: dict) -> str:
         t = r["targets"]
         rows += [
             ("target position RMSE", f"{_f(t['rmse_m'])} m"),
+            ("  along / across the ray", f"{_f(t.get('along_rmse_m'))} / {_f(t.get('across_rmse_m'))} m"),
             ("target velocity RMSE", f"{_f(t['velocity_rmse_mps'])} m/s"),
             ("moving/static accuracy", _f(t["moving_accuracy"])),
             (

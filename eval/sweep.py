@@ -7,7 +7,10 @@ their medians, to compare SlamConfig settings on the same sequences.
 gyro_bias=false backend=window``); a wrong type is refused.
 Each sequence's run and its evaluation go to --out/<sequence name>/ (run output + eval.json); a
 sequence already evaluated there is not run again. Prints each sequence's scores, the target
-RMSE's median and mean per scenario and over all; writes them to --out/sweep.json.
+RMSE's median and mean per scenario and over all, and the targets' error budget (where the
+squared position error of all sequences together lies: targets moving or parked in the ground
+truth, a track's first rows or later, along the camera's ray or across it;
+eval.metrics.targets); writes them to --out/sweep.json.
 
 ``--priors oracle:NAME`` (perception.priors.ORACLES: target-depth, parked-heading, or both
 joined by +) runs the GT priors with the true depth inside the targets' masks, or the true
@@ -85,15 +88,47 @@ def summarise(rows: list[dict]) -> dict:
     for name in dict.fromkeys(r["scenario"] for r in rows):
         sel = [r for r in rows if r["scenario"] == name]
         md, mn = stats("target_rmse_m", sel)
-        scenarios[name] = {"sequences": len(sel), "median_target_rmse_m": md, "mean_target_rmse_m": mn}
+        scenarios[name] = {
+            "sequences": len(sel),
+            "median_target_rmse_m": md,
+            "mean_target_rmse_m": mn,
+            "error_budget": error_budget(sel),
+        }
     md, mn = stats("target_rmse_m", rows)
     return {
         "sequences": rows,
         "scenarios": scenarios,
+        "error_budget": error_budget(rows),
         "median_ate_rmse_m": stats("ate_rmse_m", rows)[0],
         "median_target_rmse_m": md,
         "mean_target_rmse_m": mn,
     }
+
+
+def error_budget(rows: list[dict]) -> dict | None:
+    """The rows' target error budgets summed (eval.metrics.targets ``error_budget``): per part
+    (moving / parked, a track's start / later) its rows, RMSE, the RMSE along and across the
+    ray, and its share of all the squared error; None where no row has a budget."""
+    parts: dict[str, list[float]] = {}
+    for r in rows:
+        for k, b in (r.get("target_budget") or {}).items():
+            acc = parts.setdefault(k, [0, 0.0, 0.0])
+            acc[0] += b["rows"]
+            acc[1] += b["sq_along_m2"]
+            acc[2] += b["sq_across_m2"]
+    if not parts:
+        return None
+    total = sum(a + c for _, a, c in parts.values())
+    out = {}
+    for k, (n, a, c) in parts.items():
+        out[k] = {
+            "rows": int(n),
+            "rmse_m": float(np.sqrt((a + c) / n)) if n else None,
+            "along_rmse_m": float(np.sqrt(a / n)) if n else None,
+            "across_rmse_m": float(np.sqrt(c / n)) if n else None,
+            "share": float((a + c) / total) if total > 0 else 0.0,
+        }
+    return out
 
 
 def sweep(seqs: list[str | Path], out: str | Path, priors: str = "gt", settings: dict | None = None) -> dict:
@@ -110,6 +145,9 @@ def sweep(seqs: list[str | Path], out: str | Path, priors: str = "gt", settings:
             run_slam(s, o, priors, cfg, progress=False, overwrite=True)
             (o / "eval.json").write_text(dumps_json(evaluate(s, str(o), None)))
         e = json.loads((o / "eval.json").read_text())
+        if "error_budget" not in e["targets"]:  # evaluated before the budget: evaluated again (no SLAM)
+            e = evaluate(s, str(o), None)
+            (o / "eval.json").write_text(dumps_json(e))
         t = e["targets"]
         rows.append(
             {
@@ -119,6 +157,7 @@ def sweep(seqs: list[str | Path], out: str | Path, priors: str = "gt", settings:
                 "target_rmse_m": t["rmse_m"],
                 "idf1": t["idf1"],
                 "frames_lost": e["agent"]["frames_lost"],
+                "target_budget": t["error_budget"],
             }
         )
 
@@ -126,6 +165,25 @@ def sweep(seqs: list[str | Path], out: str | Path, priors: str = "gt", settings:
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.json").write_text(json.dumps(res, indent=1) + "\n")
     return res
+
+
+def print_budget(r: dict) -> None:
+    """The error budget as a table: per scenario (and all), each part's share of the squared
+    error and its RMSE along / across the ray."""
+    tables = [(name, sc["error_budget"]) for name, sc in r["scenarios"].items()] if len(r["scenarios"]) > 1 else []
+    tables.append(("all", r["error_budget"]))
+    if r["error_budget"] is None:
+        return
+    print("target error budget: share of the squared error, RMSE along / across the ray (m), rows")
+    for name, b in tables:
+        if not b:
+            continue
+        cells = [
+            f"{k} {v['share'] * 100:4.1f} % {v['along_rmse_m']:.2f} / {v['across_rmse_m']:.2f} ({v['rows']})"
+            for k, v in b.items()
+            if v["rows"]
+        ]
+        print(f"  {name:12s} " + ";  ".join(cells))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -154,6 +212,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"  {name:16s} {sc['sequences']:2d} sequences, target RMSE median "
                     f"{sc['median_target_rmse_m']:.3f} m, mean {sc['mean_target_rmse_m']:.3f} m"
                 )
+    print_budget(r)
     ate, md, mn = r["median_ate_rmse_m"], r["median_target_rmse_m"], r["mean_target_rmse_m"]
     print(
         "median ATE "

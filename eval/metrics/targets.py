@@ -10,6 +10,13 @@ matched to the GT targets visible in cam0 (``pixels`` >= ``min_pixels``) by the 
 algorithm on 3D distance, gated at ``gate_m``. Each track is then associated with the GT instance
 it was matched to most often; position / velocity errors of a track's rows are measured against
 that instance, so identity switches cost accuracy as well as IDF1.
+
+Given the cameras' positions (``cam_positions``, GT world, one per frame) each row's error is
+also split along the ray from the camera to the GT target (+: the estimate is too far) and
+across it, and ``error_budget`` sums the squared errors by where they arise: rows of targets the
+GT has moving or parked, in a track's first ``START_ROWS`` rows (its start) or later. Stereo
+ranges a target far worse than it places it across the view, and a track's start has the
+fewest measurements, so this tells the depth's share of the error from the rest.
 """
 
 from __future__ import annotations
@@ -19,6 +26,9 @@ from collections import Counter, defaultdict
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+#: a track's first rows, kept apart in the error budget (its filter has the fewest measurements there)
+START_ROWS = 10
+
 
 def target_scores(
     gt: dict[str, np.ndarray],
@@ -26,8 +36,10 @@ def target_scores(
     T_gt_est: np.ndarray | None = None,
     gate_m: float = 5.0,
     min_pixels: int = 1,
+    cam_positions: np.ndarray | None = None,
 ) -> dict:
-    """gt: columns of objects.csv; est: columns of targets.csv (sim.format.TARGET_COLUMNS)."""
+    """gt: columns of objects.csv; est: columns of targets.csv (sim.format.TARGET_COLUMNS);
+    cam_positions: (frames, 3) the camera's GT positions, for the along / across-ray split."""
     import motmetrics as mm
 
     A = np.eye(4) if T_gt_est is None else T_gt_est
@@ -63,6 +75,8 @@ def target_scores(
     track_gt = {tr: c.most_common(1)[0][0] for tr, c in votes.items()}
     per_track = []
     pos_err, vel_err = [], []
+    budget = {f"{m}_{p}": [0, 0.0, 0.0] for m in ("moving", "parked") for p in ("start", "later")}
+    along_all, across_all = [], []
     for tr in sorted(set(est["track_id"].tolist())):
         rows = np.flatnonzero(est["track_id"] == tr)
         g = track_gt.get(int(tr))
@@ -76,6 +90,20 @@ def target_scores(
                 vel_err.append(np.linalg.norm(v_est[ke] - v_gt[kg], axis=1))
                 entry["rmse_m"] = float(np.sqrt(np.mean(e**2)))
                 entry["length_m"] = float(np.linalg.norm(np.diff(p_gt[kg], axis=0), axis=1).sum())
+                if cam_positions is not None:
+                    along, across = _along_across(p_est[ke] - p_gt[kg], p_gt[kg] - cam_positions[est["frame"][ke]])
+                    along_all.append(along)
+                    across_all.append(across)
+                    entry["along_mean_m"] = float(np.mean(along))
+                    entry["along_rmse_m"] = float(np.sqrt(np.mean(along**2)))
+                    entry["across_rmse_m"] = float(np.sqrt(np.mean(across**2)))
+                    start = np.isin(ke, rows[:START_ROWS])
+                    for j in range(len(ke)):
+                        kind = "moving" if gt["moving"][kg[j]] else "parked"
+                        b = budget[f"{kind}_{'start' if start[j] else 'later'}"]
+                        b[0] += 1
+                        b[1] += float(along[j] ** 2)
+                        b[2] += float(across[j] ** 2)
         per_track.append(entry)
     mh = mm.metrics.create()
     summ = mh.compute(
@@ -101,5 +129,23 @@ def target_scores(
         "false_positives": int(row["num_false_positives"]),
         "misses": int(row["num_misses"]),
         "gt_observations": int(row["num_objects"]),
+        "along_rmse_m": _rms(along_all),
+        "across_rmse_m": _rms(across_all),
+        "error_budget": {k: {"rows": n, "sq_along_m2": a, "sq_across_m2": c} for k, (n, a, c) in budget.items()}
+        if cam_positions is not None
+        else None,
         "tracks": per_track,
     }
+
+
+def _along_across(err: np.ndarray, ray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each error (N, 3) along its ray (N, 3; +: beyond the target) and its size across it."""
+    u = ray / np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-9)
+    along = np.sum(err * u, axis=1)
+    across = np.linalg.norm(err - along[:, None] * u, axis=1)
+    return along, across
+
+
+def _rms(parts: list[np.ndarray]) -> float | None:
+    v = np.concatenate(parts) if parts else np.zeros(0)
+    return float(np.sqrt(np.mean(v**2))) if len(v) else None

@@ -1,5 +1,6 @@
 """The benchmark report's summaries (eval/bench.py) on hand-made results."""
 
+import numpy as np
 import pytest
 
 from eval.bench import PAPER, VARIANTS, markdown, run_bench, seed_summary
@@ -99,9 +100,39 @@ def test_a_sweep_summarises_the_target_rmse_per_scenario():
     ]
     s = summarise(rows)
     assert list(s["scenarios"]) == ["default", "air-threat", "static"]  # in the order first seen
-    assert s["scenarios"]["default"] == {"sequences": 2, "median_target_rmse_m": 0.4, "mean_target_rmse_m": 0.4}
+    assert s["scenarios"]["default"] == {
+        "sequences": 2,
+        "median_target_rmse_m": 0.4,
+        "mean_target_rmse_m": 0.4,
+        "error_budget": None,  # no row has one
+    }
     assert s["scenarios"]["air-threat"]["sequences"] == 3
     assert s["scenarios"]["air-threat"]["median_target_rmse_m"] == 1.5
     assert s["scenarios"]["static"]["median_target_rmse_m"] is None
     assert s["median_target_rmse_m"] == 0.75 and abs(s["mean_target_rmse_m"] - 0.95) < 1e-12
     assert s["median_ate_rmse_m"] == 0.025
+
+
+def test_a_sweep_sums_the_error_budgets_of_its_sequences():
+    from eval.sweep import summarise
+
+    def part(rows, along, across):
+        return {"rows": rows, "sq_along_m2": along, "sq_across_m2": across}
+
+    rows = [
+        {"scenario": "convoy", "ate_rmse_m": 0.01, "target_rmse_m": 0.5,
+         "target_budget": {"moving_start": part(10, 30.0, 10.0), "parked_later": part(20, 0.0, 0.0)}},
+        {"scenario": "convoy", "ate_rmse_m": 0.01, "target_rmse_m": 0.4,
+         "target_budget": {"moving_start": part(6, 2.0, 6.0), "parked_later": part(20, 40.0, 8.0)}},
+        {"scenario": "urban", "ate_rmse_m": 0.01, "target_rmse_m": None, "target_budget": None},
+    ]  # fmt: skip
+    s = summarise(rows)
+    b = s["scenarios"]["convoy"]["error_budget"]
+    assert b["moving_start"]["rows"] == 16
+    assert b["moving_start"]["rmse_m"] == pytest.approx(np.sqrt(48.0 / 16))
+    assert b["moving_start"]["along_rmse_m"] == pytest.approx(np.sqrt(32.0 / 16))
+    assert b["moving_start"]["across_rmse_m"] == pytest.approx(np.sqrt(16.0 / 16))
+    assert b["moving_start"]["share"] == pytest.approx(48.0 / 96.0)
+    assert b["parked_later"]["share"] == pytest.approx(48.0 / 96.0)
+    assert s["scenarios"]["urban"]["error_budget"] is None
+    assert s["error_budget"] == b  # the only scenario with a budget

@@ -717,6 +717,47 @@ class TestTargets:
         assert s["velocity_rmse_mps"] == 0.0
         assert s["mota"] == 1.0 and s["idf1"] == 1.0
 
+    def test_error_along_and_across_the_ray_and_the_budget(self):
+        gt = _gt_objects()
+        est = _est_from_gt(gt)
+        cams = np.zeros((N_FRAMES, 3))
+        cams[:, 1] = -50.0  # the camera 50 m down the y axis: target 1 (at the origin) is straight ahead
+        tr = est["track_id"]
+        # target 1 (parked): 0.4 m too far along its ray and 0.3 m across (x); target 2 (moving):
+        # 1 m off along z, across its ray, but only in its first START_ROWS rows
+        est["y"] = np.where(tr == 101, est["y"] + 0.4, est["y"])
+        est["x"] = np.where(tr == 101, est["x"] + 0.3, est["x"])
+        early = est["frame"] < targets.START_ROWS
+        est["z"] = np.where((tr == 102) & early, est["z"] + 1.0, est["z"])
+        s = targets.target_scores(gt, est, cam_positions=cams)
+        by_track = {t["track_id"]: t for t in s["tracks"]}
+        assert by_track[101]["along_mean_m"] == pytest.approx(0.4, abs=1e-12)
+        assert by_track[101]["along_rmse_m"] == pytest.approx(0.4, abs=1e-12)
+        assert by_track[101]["across_rmse_m"] == pytest.approx(0.3, abs=1e-12)
+        assert by_track[102]["along_rmse_m"] == pytest.approx(0.0, abs=1e-12)  # z is across its ray
+        assert by_track[102]["across_rmse_m"] == pytest.approx(np.sqrt(0.5), abs=1e-12)
+        assert by_track[103]["along_rmse_m"] == 0.0 and by_track[103]["across_rmse_m"] == 0.0
+        b = s["error_budget"]
+        start, n = targets.START_ROWS, N_FRAMES
+        assert b["parked_start"] == {
+            "rows": start,
+            "sq_along_m2": pytest.approx(0.16 * start),
+            "sq_across_m2": pytest.approx(0.09 * start),
+        }
+        assert b["parked_later"]["rows"] == n - start
+        assert b["parked_later"]["sq_along_m2"] == pytest.approx(0.16 * (n - start))
+        assert b["moving_start"]["rows"] == 2 * start
+        assert b["moving_start"]["sq_across_m2"] == pytest.approx(1.0 * start)
+        assert b["moving_later"]["rows"] == 2 * (n - start)
+        assert b["moving_later"]["sq_along_m2"] + b["moving_later"]["sq_across_m2"] == pytest.approx(0.0, abs=1e-18)
+        # the budget's parts add up to the whole RMSE
+        total = sum(v["sq_along_m2"] + v["sq_across_m2"] for v in b.values())
+        assert np.sqrt(total / (3 * n)) == pytest.approx(s["rmse_m"], rel=1e-12)
+        assert s["along_rmse_m"] ** 2 + s["across_rmse_m"] ** 2 == pytest.approx(s["rmse_m"] ** 2, rel=1e-12)
+        # without the cameras there is no split
+        s = targets.target_scores(gt, est)
+        assert s["error_budget"] is None and s["along_rmse_m"] is None and "along_rmse_m" not in s["tracks"][0]
+
     def test_wrong_moving_flag(self):
         gt = _gt_objects()
         est = _est_from_gt(gt)
