@@ -170,10 +170,10 @@ def sweep(seqs: list[str | Path], out: str | Path, priors: str = "gt", settings:
 def print_budget(r: dict) -> None:
     """The error budget as a table: per scenario (and all), each part's share of the squared
     error and its RMSE along / across the ray."""
-    tables = [(name, sc["error_budget"]) for name, sc in r["scenarios"].items()] if len(r["scenarios"]) > 1 else []
-    tables.append(("all", r["error_budget"]))
     if r["error_budget"] is None:
         return
+    tables = [(name, sc["error_budget"]) for name, sc in r["scenarios"].items()] if len(r["scenarios"]) > 1 else []
+    tables.append(("all", r["error_budget"]))
     print("target error budget: share of the squared error, RMSE along / across the ray (m), rows")
     for name, b in tables:
         if not b:
