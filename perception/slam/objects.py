@@ -47,6 +47,9 @@ class Track:
     flip: list = field(default_factory=list)  # (the heading's fit cost, the half turn's) per view
     research: object | None = None  # bodies.HeadingSearch run again on a grown mask, while it runs
     rebased: bool = False  # the second search turned its heading this frame: its filter is to forget its place
+    # while no mask of its own matches it: its last mask carried on by each frame's flow (where a
+    # merged mask may hold its pixels, Tracker.ghosts)
+    ghost: np.ndarray | None = None
 
     @property
     def class_id(self) -> int:
@@ -427,10 +430,16 @@ class Tracker:
                 self.next_id += 1
                 self.tracks[t.id] = t
                 out[tag] = t
+        matched = {t.id for t in out.values()}
+        for t in live:
+            if t.id not in matched:  # carried on by the flow into this frame
+                g = t.ghost if t.ghost is not None else t.last_mask
+                t.ghost = warp_mask(g, flow_prev) if flow_prev is not None else g
         for tag, t in out.items():
             t.last_mask = masks[tag]
             t.last_frame = frame
+            t.ghost = None
         for t in self.tracks.values():  # a track past the gap can never match again: free its mask
             if t.last_mask is not None and frame - t.last_frame > self.max_gap:
-                t.last_mask = None
+                t.last_mask = t.ghost = None
         return out

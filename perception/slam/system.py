@@ -81,6 +81,14 @@ from sim.geometry import inv_T, make_T, so3_log
 # convoy 2.28 / 1.57 / 1.15 m, default 1.48 / 1.48 / 0.99 m, air-threat 2.57 / 2.25 / 2.25 m; GT
 # priors unchanged but for air-threat's IDF1 (0.77 -> 0.72 with 5 m; RMSE 2.86 -> 2.87 m)
 REID_MAX_M = 5.0
+# a merged mask (_split_merged): it covers this share of a lost track's flow-carried mask, and the
+# stereo depth there lies within SPLIT_DEPTH_TOL_M (+5 %) of that track's predicted range, up to
+# SPLIT_SURFACE_M nearer (its visible surface is nearer than its centre)
+SPLIT_MIN_SHARE = 0.3
+SPLIT_MIN_HITS = 2  # the lost track's measurements: a target seen twice before the merge may be confirmed by its parts
+SPLIT_DEPTH_TOL_M = 1.0
+SPLIT_SURFACE_M = 4.0
+SPLIT_MIN_APART_M = 2.5  # the two tracks' predicted places: nearer, they are one target's two tracks
 TRACK_SNAP_PX = 0.1  # see DynamicSLAM._track: a landmark's track goes on only this near its keypoint
 FAR_FALLBACK_INLIERS = 3  # fewer near static points than this many times min_inliers: far ones join
 # the fastest scene flow a young track's heading is taken from (SlamConfig.flow_heading_hits), m/s
@@ -302,6 +310,9 @@ class SlamConfig:
     # occlusion longer than the mask gap): it takes the track of the same class whose filter
     # predicts it within the chi-square gate, if that track was last seen at most this many frames ago
     reid_frames: int = 30
+    # part a mask that also holds a lost track's pixels at that track's depth between the two
+    # (_split_merged): a segmenter's mask of a target passing behind another can take both in
+    split_merged: bool = True
     # a track enters the output and the online estimate once its filter has taken this many
     # position measurements: short tracks of spurious or fragmentary detections stay out. Target
     # RMSE with learned priors, 0 / 3 / 5 hits: urban 4.57 / 4.57 / 3.51 m, convoy 2.68 / 2.53 /
@@ -622,6 +633,9 @@ class DynamicSLAM:
         self.assoc: dict[int, dict] = {}  # frame -> {tag: Track} of the last two frames
         self._refined: set[int] = set()  # tags of this frame whose depth is the refined mask disparity
         self._masks: dict[int, np.ndarray] = {}  # this frame's instance masks by tag
+        self._sgm_depth: np.ndarray | None = None  # this frame's stereo depth before the targets' planes
+        self._lr: tuple[np.ndarray, np.ndarray] | None = None  # this frame's images (_split_merged)
+        self.split_masks = 0  # masks parted between two tracks (_split_merged)
         self.next_landmark = 0
         self.window = None
         if self.cfg.backend == "window":
@@ -888,6 +902,7 @@ class DynamicSLAM:
         t = self._tic()
         if labels is not None and pri is not None:
             odepth, self._refined, self._masks = f.object_depth, f.refined, f.masks
+            self._sgm_depth, self._lr = f.depth, (left, right)
             self._objects(k, pri, labels, odepth, prev)
             depth = odepth  # the next frame's scene flow starts from the targets' refined depth
             if self.window is not None and cfg.object_motion:
@@ -1269,6 +1284,8 @@ class DynamicSLAM:
         oracle_R = {int(d["id"]): np.asarray(d["oracle_R_cam_obj"]) for d in pri.detections if "oracle_R_cam_obj" in d}
         assoc = self.tracker.associate(k, masks, prev["flow"] if prev is not None else None)
         t_s = self._t_s = (self.t_ns[k] - self.t_ns[0]) * 1e-9
+        if cfg.split_merged:
+            self._split_merged(k, t_s, assoc, masks, cls, depth)
         if cfg.reid_frames > 0:
             self._reidentify(k, t_s, assoc, masks, cls, depth)
         self.assoc = {k: assoc, k - 1: self.assoc.get(k - 1, {})}
@@ -1487,6 +1504,89 @@ class DynamicSLAM:
         self.body_fits += 1
         return fit.centre
 
+    def _split_merged(self, k: int, t_s: float, assoc: dict, masks: dict, cls: dict, depth: np.ndarray) -> None:
+        """Part a mask that holds the pixels of a second target (a segmenter's merged mask) between
+        their tracks. A parked track B (tested static, seen at least SPLIT_MIN_HITS times) that no
+        mask matched this frame has its last mask carried on by the flow (``Track.ghost``). Where
+        the mask matched to another track A covers ``SPLIT_MIN_SHARE`` of that ghost, is mostly
+        not in it, and the stereo depth there is B's (near the range B's filter predicts, nearer
+        it than A's), those pixels go to B and the rest stay A's. Not parted: an occluder in front
+        of B (its pixels there are at its own depth); a new track A, or one whose filter may be
+        where B's is (SPLIT_MIN_APART_M, or the chi-square gate of the two predictions), which may
+        be B's own target seen again; a moving B, whose ghost misses what it turns into view. Each
+        part's disparity plane is fitted again (the merged mask's lay across two surfaces). The
+        ghost of B goes on whole, so the next frame's merged mask is parted by it too."""
+        cfg = self.cfg
+        matched = {tr.id for tr in assoc.values()}
+        cam = self.X[-1][:3, 3]
+        sgm = self._sgm_depth if self._sgm_depth is not None else depth
+        parts: dict[int, np.ndarray] = {}
+        for b in list(self.tracker.tracks.values()):
+            g = b.ghost
+            if b.id in matched or g is None or b.filter is None or b.hits < SPLIT_MIN_HITS:
+                continue
+            tests = self.moving.get(b.id, [])
+            if not tests or any(tests[-3:]):
+                continue  # a moving target's ghost misses what it turns into view: parked ones only
+            gb = bbox(g)
+            n_g = int(g.sum())
+            if gb is None or n_g < cfg.min_target_px:
+                continue
+            best = None
+            for tag, a in assoc.items():
+                mb = bbox(masks[tag]) if a.id != b.id else None
+                if mb is None or mb[0] >= gb[1] or gb[0] >= mb[1] or mb[2] >= gb[3] or gb[2] >= mb[3]:
+                    continue  # the boxes do not overlap: neither do the masks
+                y0, y1, x0, x1 = gb
+                n = int(np.count_nonzero(masks[tag][y0:y1, x0:x1] & g[y0:y1, x0:x1]))
+                if n >= SPLIT_MIN_SHARE * n_g and n >= cfg.min_target_px and (best is None or n > best[1]):
+                    best = (tag, n)
+            if best is None:
+                continue
+            tag, n = best
+            inter = masks[tag] & g
+            rest = masks[tag] & ~inter
+            if int(rest.sum()) < max(cfg.min_target_px, n):
+                continue  # the mask is mostly B's (a track switch, or A hides B): nothing to part
+            z = sgm[inter]
+            z = z[z > 0]
+            if len(z) < 5:
+                continue
+            zm = float(np.median(z))
+            _, xb, Pb = b.filter.predict(t_s)
+            p_b = xb[:3]
+            r_b = float(np.linalg.norm(p_b - cam))
+            tol = SPLIT_DEPTH_TOL_M + 0.05 * r_b
+            if not (r_b - SPLIT_SURFACE_M - tol <= zm <= r_b + tol):
+                continue
+            a = assoc[tag]
+            if a.filter is None:
+                continue  # a new track: it may be B's target seen again, not a second one
+            _, xa, Pa = a.filter.predict(t_s)
+            p_a, y = xa[:3], xa[:3] - p_b
+            if np.linalg.norm(y) < SPLIT_MIN_APART_M or float(y @ np.linalg.solve(Pa[:3, :3] + Pb[:3, :3], y)) < 16.3:
+                continue  # A's filter may be where B's is: one target with two tracks, not two targets
+            if abs(zm - float(np.linalg.norm(p_a - cam))) <= abs(zm - r_b):
+                continue  # the depth there is as much A's: an occluder, not a merge
+            new = max(max(masks), max(parts, default=0)) + 1
+            masks[tag] = rest
+            masks[new] = inter
+            parts[tag], parts[new] = rest, inter
+            cls[new] = b.class_id
+            assoc[new] = b
+            b.last_mask, b.last_frame = inter, k  # (its ghost stays: Tracker.associate carries it on)
+            matched.add(b.id)
+            self.split_masks += 1
+        if parts and cfg.object_stereo and self._lr is not None:
+            fb = self.K[0, 0] * self.meta.baseline_m
+            new_depth, done = refine_mask_depth(sgm, *self._lr, parts, fb)
+            for tag, m in parts.items():
+                depth[m] = new_depth[m]
+                if tag in done:
+                    self._refined.add(tag)
+                else:
+                    self._refined.discard(tag)
+
     def _reidentify(self, k: int, t_s: float, assoc: dict, masks: dict, cls: dict, depth: np.ndarray) -> None:
         """Give the masks that started a track this frame the track of a target lost within
         ``reid_frames`` when its filter predicts them (same class, Mahalanobis gate, Hungarian)."""
@@ -1567,6 +1667,7 @@ class DynamicSLAM:
             # the last gyro bias estimate (rad/s, body frame; loose mode's or the window's), None without
             "gyro_bias_rad_s": None if self.bias is None else [float(x) for x in np.asarray(self.bias.gyroscope())],
             "target_reidentifications": self.reids,
+            "target_masks_split": self.split_masks,
             "target_body_fits": self.body_fits,
             "target_measurements_gated": self.gated,
             "target_headings_turned": self.flips,

@@ -556,3 +556,70 @@ def test_target_filter_settings_are_checked():
     f = CVFilter(np.zeros(3), 1.0, accel_sigma=3.0, speed_sigma=12.0)
     np.testing.assert_allclose(np.diag(f.P), [1, 1, 1, 144, 144, 144])
     assert f.q == 9.0
+
+
+def _merge_scene(slam, b_depth: float):
+    """Frame 10: a tank (class 2, track A, 33 m) beside a parked jeep (class 6, track B, 27 m),
+    each with its own mask; frame 11: the jeep's mask is gone and the tank's takes in the jeep's
+    pixels. The jeep's pixels there are at b_depth (m): 26 if the mask merged the two, or the
+    depth of a nearer vehicle that drove in front of the jeep and hides it."""
+    K = slam.K
+    slam.X = [np.eye(4)] * 12
+    a = _lost_track(slam, 1, 2, [0.0, 0.0, 33.0], [5.0, 0.0, 0.0], last_frame=10, t=1.0)
+    b = _lost_track(slam, 2, 6, [3.0, 0.0, 27.0], [0.0, 0.0, 0.0], last_frame=10, t=1.0)
+    mA, mB = _mask_at(K, np.array([0.0, 0.0, 33.0]), half=12), _mask_at(K, np.array([3.0, 0.0, 27.0]), half=6)
+    mA &= ~mB
+    a.last_mask, b.last_mask = mA, mB
+    a.hits = b.hits = 2  # the jeep was seen twice before the merge
+    slam.moving[1], slam.moving[2] = [True, True], [False, False]
+    flow = np.zeros((240, 320, 2), np.float32)
+    depth = np.full((240, 320), 80.0, np.float32)
+    depth[mA], depth[mB] = 32.0, b_depth
+    masks = {3: mA | mB}
+    assoc = slam.tracker.associate(11, masks, flow)
+    assert assoc[3] is a and b.ghost is not None and b.ghost.sum() == mB.sum()  # carried on by the flow
+    cls = {3: 2}
+    slam._split_merged(11, 1.1, assoc, masks, cls, depth)
+    return a, b, mA, mB, assoc, masks, cls
+
+
+def test_a_merged_mask_is_parted_between_the_two_tracks():
+    slam = _slam()
+    a, b, mA, mB, assoc, masks, cls = _merge_scene(slam, 26.0)
+    assert slam.split_masks == 1 and len(masks) == 2
+    new = next(t for t in masks if t != 3)
+    assert assoc[new] is b and cls[new] == 6 and b.last_frame == 11
+    assert np.array_equal(masks[new], mB) and np.array_equal(masks[3], mA)
+    assert b.ghost is not None  # it goes on whole: the next frame's merged mask is parted by it too
+
+
+def test_a_merged_mask_is_not_parted_for_a_moving_track_or_one_target_with_two_tracks():
+    for case in ("moving", "same place", "new track"):
+        slam = _slam()
+        K = slam.K
+        slam.X = [np.eye(4)] * 12
+        a = _lost_track(slam, 1, 2, [0.0, 0.0, 33.0], [5.0, 0.0, 0.0], last_frame=10, t=1.0)
+        b = _lost_track(slam, 2, 6, [3.0, 0.0, 27.0], [0.0, 0.0, 0.0], last_frame=10, t=1.0)
+        if case == "same place":  # A is a second track of B's target (its filter as uncertain as a new one's)
+            a.filter.x[:3], a.filter.x[3:], a.filter.P[:3, :3] = [3.5, 0.0, 27.5], 0.0, np.eye(3) * 9.0
+        mA, mB = _mask_at(K, np.array([0.0, 0.0, 33.0]), half=12), _mask_at(K, np.array([3.0, 0.0, 27.0]), half=6)
+        mA &= ~mB
+        a.last_mask, b.last_mask = mA, mB
+        a.hits = b.hits = 2
+        slam.moving[1], slam.moving[2] = [True], [case == "moving"]
+        if case == "new track":
+            a.filter = None
+        depth = np.full((240, 320), 80.0, np.float32)
+        depth[mA], depth[mB] = 32.0, 26.0
+        masks = {3: mA | mB}
+        assoc = slam.tracker.associate(11, masks, np.zeros((240, 320, 2), np.float32))
+        slam._split_merged(11, 1.1, assoc, masks, {3: 2}, depth)
+        assert slam.split_masks == 0 and list(masks) == [3], case
+
+
+def test_a_nearer_target_hiding_a_lost_track_keeps_its_pixels():
+    for hider in (32.0, 18.0):  # at the tank's depth, or a vehicle in front of both
+        slam = _slam()
+        a, b, mA, mB, assoc, masks, cls = _merge_scene(slam, hider)
+        assert slam.split_masks == 0 and list(masks) == [3] and np.array_equal(masks[3], mA | mB)
+        assert b.last_frame == 10
