@@ -50,6 +50,7 @@ class Track:
     # while no mask of its own matches it: its last mask carried on by each frame's flow (where a
     # merged mask may hold its pixels, Tracker.ghosts)
     ghost: np.ndarray | None = None
+    young_rows: list = field(default_factory=list)  # its rows while not yet confirmed (SlamConfig.young_restart)
 
     @property
     def class_id(self) -> int:

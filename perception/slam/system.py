@@ -339,6 +339,15 @@ class SlamConfig:
     # priors, session 16's 16 sequences, median 0.843 -> 0.794 m, mean 1.100 -> 1.045 m (6 better,
     # 3 worse by under 0.03 m); IDF1 median, GT priors 0.931 both, learned 0.817 -> 0.814
     target_gate: float = 16.3
+    # a track not yet confirmed (fewer than min_hits measurements) whose filter cannot explain a
+    # measurement (target_gate) starts again from it, its earlier rows dropped: its first masks were
+    # of another target, or of two merged (a track that began 15 m short on a mask of a parked
+    # launcher and a transport behind it, and carried the wrong velocity for 20 frames). Session
+    # 29: GT priors, the 24, target RMSE median / mean 0.384 / 0.535 -> 0.361 / 0.515 m (urban seed
+    # 3 0.961 -> 0.744, seed 14 0.471 -> 0.186; none worse by more than 0.008 m; IDF1 median 0.926
+    # -> 0.920, the dropped rows now misses); learned priors, the 16, 0.700 / 0.772 -> 0.649 /
+    # 0.742 m (default seed 12 0.979 -> 0.526)
+    young_restart: bool = True
     # a mask of fewer pixels gives its track no position measurement (its class vote still
     # counts): at 640x480 that is under ~6x6 px, a target 150 m away, where the mask's disparity
     # (1-1.5 px) cannot be fitted and SGM's errs by tens of metres; the learned detector, which runs
@@ -636,6 +645,7 @@ class DynamicSLAM:
         self._sgm_depth: np.ndarray | None = None  # this frame's stereo depth before the targets' planes
         self._lr: tuple[np.ndarray, np.ndarray] | None = None  # this frame's images (_split_merged)
         self.split_masks = 0  # masks parted between two tracks (_split_merged)
+        self.restarted = 0  # young tracks started again (SlamConfig.young_restart)
         self.next_landmark = 0
         self.window = None
         if self.cfg.backend == "window":
@@ -1331,6 +1341,16 @@ class DynamicSLAM:
                 if float(y @ np.linalg.solve(S, y)) > cfg.target_gate:
                     self.gated += 1
                     continue  # the track coasts on its prediction
+            elif cfg.young_restart and cfg.target_gate > 0 and track.filter is not None:
+                _, xp, Pp = track.filter.predict(t_s)
+                S = Pp[:3, :3] + (np.eye(3) * sigma**2 if cov is None else cov)
+                y = c - xp[:3]
+                if float(y @ np.linalg.solve(S, y)) > cfg.target_gate:  # its first masks were not this target's
+                    self.rows.drop(track.young_rows)
+                    if self.smoother is not None:
+                        self.smoother.hist.pop(track.id, None)
+                    track.filter, track.hits, track.young_rows = None, 0, []
+                    self.restarted += 1
             air = track.class_id in fmt.AIRCRAFT_CLASSES and (moving or not tests)  # a parked one stays put
             accel = cfg.target_accel_sigma_air if air else cfg.target_accel_sigma
             if track.filter is None:
@@ -1345,6 +1365,7 @@ class DynamicSLAM:
             rng = cfg.max_target_range_m
             far = rng > 0 and float(np.linalg.norm(p - self.X[-1][:3, 3])) > rng
             self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving], far=far)
+            track.young_rows = track.young_rows + [len(self.rows) - 1] if track.hits < cfg.min_hits else []
             if self.smoother is not None:
                 hold = cfg.static_lag if (tests and not moving) else 0
                 for row, x in self.smoother.add(track.id, len(self.rows) - 1, track.filter, hold):
@@ -1668,6 +1689,7 @@ class DynamicSLAM:
             "gyro_bias_rad_s": None if self.bias is None else [float(x) for x in np.asarray(self.bias.gyroscope())],
             "target_reidentifications": self.reids,
             "target_masks_split": self.split_masks,
+            "target_tracks_restarted": self.restarted,
             "target_body_fits": self.body_fits,
             "target_measurements_gated": self.gated,
             "target_headings_turned": self.flips,
@@ -1684,7 +1706,7 @@ class RowLog:
     """The per-frame target rows [frame, t_ns, track id, class id, x, y, z, vx, vy, vz, moving] in
     growable numpy buffers (~90 bytes a row instead of a Python list's ~500). A row logged
     ``far`` (beyond ``SlamConfig.max_target_range_m``) keeps its place for the smoother but is not
-    reported by ``all`` and ``last``."""
+    reported by ``all`` and ``last``; nor is a dropped one (``drop``)."""
 
     def __init__(self, capacity: int = 1024):
         self.i = np.zeros((capacity, 6), np.int64)  # frame, t_ns, track, class, moving, far
@@ -1715,6 +1737,10 @@ class RowLog:
         while j > 0 and self.i[j - 1, 0] == frame:
             j -= 1
         return [self._row(m) for m in range(j, self.n) if not self.i[m, 5]]
+
+    def drop(self, rows: list[int]) -> None:
+        """Rows never to be reported (a young track's, started again)."""
+        self.i[rows, 5] = 1
 
     def rotate(self, R: np.ndarray) -> None:
         self.f[: self.n, :3] = self.f[: self.n, :3] @ R.T

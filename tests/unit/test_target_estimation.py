@@ -382,6 +382,35 @@ def test_a_confirmed_track_refuses_a_measurement_its_filter_cannot_explain():
             assert tr.hits == 11 and tr.filter.position[2] > 30.0
 
 
+def test_a_young_track_its_filter_cannot_explain_starts_again_without_its_first_rows():
+    """A track seen twice 15 m short (its first masks took in a nearer target) and then where it
+    is starts again there, and its two wrong rows are never reported; with the rule off, or for
+    a measurement its filter explains, it goes on (three rows)."""
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    for third, restart in (([0.0, 0.0, 45.0], True), ([0.0, 0.0, 45.0], False), ([0.0, 0.0, 30.3], None)):
+        cfg = SlamConfig(imu="off", class_offsets="", body_templates="", young_restart=restart is not False)
+        slam = DynamicSLAM(meta, cfg)
+        slam.X, slam.t_ns = [np.eye(4)], [0]
+        for k, P in enumerate(([0.0, 0.0, 30.0], [0.0, 0.0, 30.0], third)):
+            if k:
+                slam.X.append(np.eye(4))
+                slam.t_ns.append(k * 100_000_000)
+            P = np.array(P)
+            mask = _mask_at(K, P)
+            depth = np.where(mask, P[2], 0.0).astype(np.float32)
+            slam._masks, slam._refined = {5: mask}, {5}
+            pri = SimpleNamespace(detections=[{"id": 5, "class_id": 8}])
+            slam._objects(k, pri, np.where(mask, 5, 0), depth, None)
+        (tr,) = slam.tracker.tracks.values()
+        rows = list(slam.rows.all())
+        if restart:
+            assert slam.restarted == 1 and tr.hits == 1 and [r[0] for r in rows] == [2]
+            assert rows[0][6] > 44.0  # the filter starts at the new place, not between the two
+        else:
+            assert slam.restarted == 0 and tr.hits == 3 and [r[0] for r in rows] == [0, 1, 2]
+
+
 def test_flow_velocity_is_the_median_scene_flow_and_refuses_one_carried_off_the_target():
     rng = np.random.default_rng(3)
     P0 = rng.normal(size=(200, 3)) + [0.0, 0.0, 30.0]
