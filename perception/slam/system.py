@@ -1531,7 +1531,7 @@ class DynamicSLAM:
         mask matched this frame has its last mask carried on by the flow (``Track.ghost``). Where
         the mask matched to another track A covers ``SPLIT_MIN_SHARE`` of that ghost, is mostly
         not in it, and the stereo depth there is B's (near the range B's filter predicts, nearer
-        it than A's), those pixels go to B and the rest stay A's. Not parted: an occluder in front
+        it than A's) and not the rest's, those pixels go to B and the rest stay A's. Not parted: an occluder in front
         of B (its pixels there are at its own depth); a new track A, or one whose filter may be
         where B's is (SPLIT_MIN_APART_M, or the chi-square gate of the two predictions), which may
         be B's own target seen again; a moving B, whose ghost misses what it turns into view. Each
@@ -1580,6 +1580,10 @@ class DynamicSLAM:
             tol = SPLIT_DEPTH_TOL_M + 0.05 * r_b
             if not (r_b - SPLIT_SURFACE_M - tol <= zm <= r_b + tol):
                 continue
+            zr = sgm[rest]
+            zr = zr[zr > 0]
+            if len(zr) < 5 or abs(float(np.median(zr)) - zm) < tol:
+                continue  # the rest is at the same depth: one target's mask, not two targets'
             a = assoc[tag]
             if a.filter is None:
                 continue  # a new track: it may be B's target seen again, not a second one

@@ -623,7 +623,9 @@ def test_a_merged_mask_is_parted_between_the_two_tracks():
 
 
 def test_a_merged_mask_is_not_parted_for_a_moving_track_or_one_target_with_two_tracks():
-    for case in ("moving", "same place", "new track"):
+    """Not parted: a moving B; an A whose filter is where B's is, or that has none yet (either may
+    be B's own target with a second track); a mask whose rest lies at B's depth."""
+    for case in ("moving", "same place", "new track", "same depth"):
         slam = _slam()
         K = slam.K
         slam.X = [np.eye(4)] * 12
@@ -640,6 +642,8 @@ def test_a_merged_mask_is_not_parted_for_a_moving_track_or_one_target_with_two_t
             a.filter = None
         depth = np.full((240, 320), 80.0, np.float32)
         depth[mA], depth[mB] = 32.0, 26.0
+        if case == "same depth":  # the rest of the mask lies where B's part does: one target's mask
+            depth[mA] = 26.5
         masks = {3: mA | mB}
         assoc = slam.tracker.associate(11, masks, np.zeros((240, 320, 2), np.float32))
         slam._split_merged(11, 1.1, assoc, masks, {3: 2}, depth)
