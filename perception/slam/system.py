@@ -1542,6 +1542,7 @@ class DynamicSLAM:
         cam = self.X[-1][:3, 3]
         sgm = self._sgm_depth if self._sgm_depth is not None else depth
         parts: dict[int, np.ndarray] = {}
+        boxes: dict[int, tuple | None] = {}  # the masks' boxes, found once
         for b in list(self.tracker.tracks.values()):
             g = b.ghost
             if b.id in matched or g is None or b.filter is None or b.hits < SPLIT_MIN_HITS:
@@ -1550,12 +1551,14 @@ class DynamicSLAM:
             if not tests or any(tests[-3:]):
                 continue  # a moving target's ghost misses what it turns into view: parked ones only
             gb = bbox(g)
-            n_g = int(g.sum())
-            if gb is None or n_g < cfg.min_target_px:
+            n_g = int(np.count_nonzero(g[gb[0] : gb[1], gb[2] : gb[3]])) if gb is not None else 0
+            if n_g < cfg.min_target_px:
                 continue
             best = None
             for tag, a in assoc.items():
-                mb = bbox(masks[tag]) if a.id != b.id else None
+                if tag not in boxes or tag in parts:
+                    boxes[tag] = bbox(masks[tag])
+                mb = boxes[tag] if a.id != b.id else None
                 if mb is None or mb[0] >= gb[1] or gb[0] >= mb[1] or mb[2] >= gb[3] or gb[2] >= mb[3]:
                     continue  # the boxes do not overlap: neither do the masks
                 y0, y1, x0, x1 = gb
