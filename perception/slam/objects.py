@@ -48,7 +48,7 @@ class Track:
     research: object | None = None  # bodies.HeadingSearch run again on a grown mask, while it runs
     rebased: bool = False  # the second search turned its heading this frame: its filter is to forget its place
     # while no mask of its own matches it: its last mask carried on by each frame's flow (where a
-    # merged mask may hold its pixels, Tracker.ghosts)
+    # merged mask may hold its pixels; SLAM's _split_merged parts such a mask by it)
     ghost: np.ndarray | None = None
     young_rows: list = field(default_factory=list)  # its rows while not yet confirmed (SlamConfig.young_restart)
 

@@ -311,7 +311,10 @@ class SlamConfig:
     # predicts it within the chi-square gate, if that track was last seen at most this many frames ago
     reid_frames: int = 30
     # part a mask that also holds a lost track's pixels at that track's depth between the two
-    # (_split_merged): a segmenter's mask of a target passing behind another can take both in
+    # (_split_merged): a segmenter's mask of a target passing behind another can take both in.
+    # Session 29, learned priors: urban seed 11 (a tank's mask took in a parked jeep's pixels over
+    # 15 frames, and the tank's track was scored against the jeep) 2.562 -> 0.610 m, the other 15
+    # of the 16 and all 24 with GT priors unchanged (no GT mask is parted)
     split_merged: bool = True
     # a track enters the output and the online estimate once its filter has taken this many
     # position measurements: short tracks of spurious or fragmentary detections stay out. Target
@@ -1531,10 +1534,11 @@ class DynamicSLAM:
         mask matched this frame has its last mask carried on by the flow (``Track.ghost``). Where
         the mask matched to another track A covers ``SPLIT_MIN_SHARE`` of that ghost, is mostly
         not in it, and the stereo depth there is B's (near the range B's filter predicts, nearer
-        it than A's) and not the rest's, those pixels go to B and the rest stay A's. Not parted: an occluder in front
-        of B (its pixels there are at its own depth); a new track A, or one whose filter may be
-        where B's is (SPLIT_MIN_APART_M, or the chi-square gate of the two predictions), which may
-        be B's own target seen again; a moving B, whose ghost misses what it turns into view. Each
+        it than A's) and not the rest's, those pixels go to B and the rest stay A's. Not parted:
+        an occluder in front of B (its pixels there are at its own depth); a new track A, or one
+        whose filter may be where B's is (SPLIT_MIN_APART_M, or the chi-square gate of the two
+        predictions), either of which may be B's own target seen again; a rest at the part's
+        depth (one target's mask); a moving B, whose ghost misses what it turns into view. Each
         part's disparity plane is fitted again (the merged mask's lay across two surfaces). The
         ghost of B goes on whole, so the next frame's merged mask is parted by it too."""
         cfg = self.cfg
