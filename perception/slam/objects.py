@@ -34,6 +34,9 @@ from perception.stereo.refine import bbox
 HALF_DEPTH_M = {1: 1.3, 2: 1.7, 3: 1.3, 4: 1.0, 5: 0.4, 6: 0.9, 7: 1.3, 8: 1.25}
 
 
+CHI2_3DOF_999 = 16.3  # the chi-square of 3 degrees of freedom at 99.9 %: a gate on 3D innovations
+
+
 @dataclass
 class Track:
     id: int
@@ -282,7 +285,7 @@ class CVFilter:
         self.x = self.x + Kg @ (z - H @ self.x)
         self.P = (np.eye(6) - Kg @ H) @ self.P
 
-    def update_velocity(self, v: np.ndarray, sigma: float, gate: float = 16.3) -> bool:
+    def update_velocity(self, v: np.ndarray, sigma: float, gate: float = CHI2_3DOF_999) -> bool:
         """A direct velocity measurement (m/s, world), e.g. from the object's SE(3) motion; refused
         (False) when its innovation fails the chi-square gate (3 dof, 99.9 %)."""
         H = np.hstack([np.zeros((3, 3)), np.eye(3)])
@@ -371,6 +374,11 @@ class LagSmoother:
                     e["x_next_pred"] = R6 @ e["x_next_pred"]
 
 
+def boxes_overlap(a: tuple | None, b: tuple | None) -> bool:
+    """Whether two (y0, y1, x0, x1) boxes (``bbox``'s; None: an empty mask) overlap."""
+    return a is not None and b is not None and a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]
+
+
 def warp_mask(mask: np.ndarray, flow: np.ndarray) -> np.ndarray:
     """The mask moved forward by its flow (nearest pixel), for association with frame k."""
     out = np.zeros_like(mask)
@@ -413,7 +421,7 @@ class Tracker:
             n_prev = int(prev.sum())
             for a, tag in enumerate(tags):
                 mb = boxes[tag]
-                if mb is None or mb[0] >= pb[1] or pb[0] >= mb[1] or mb[2] >= pb[3] or pb[2] >= mb[3]:
+                if not boxes_overlap(mb, pb):
                     continue  # the boxes do not overlap: neither do the masks
                 y0, y1, x0, x1 = max(pb[0], mb[0]), min(pb[1], mb[1]), max(pb[2], mb[2]), min(pb[3], mb[3])
                 inter = int(np.logical_and(prev[y0:y1, x0:x1], masks[tag][y0:y1, x0:x1]).sum())

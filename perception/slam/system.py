@@ -58,9 +58,11 @@ from perception.slam.imu import (
     preint_params,
 )
 from perception.slam.objects import (
+    CHI2_3DOF_999,
     CVFilter,
     LagSmoother,
     Tracker,
+    boxes_overlap,
     centroid,
     flow_velocity,
     object_motion,
@@ -1145,7 +1147,7 @@ class DynamicSLAM:
         dR_vision = R_cb.T @ T_vision[:3, :3].T @ R_cb  # body k-1 -> body k, as the gyro's deltaRij
         miss = -so3_log(np.asarray(pim.deltaRij().matrix()).T @ dR_vision) / dt  # b - b_hat (rad/s)
         S = self._bias_P + R_meas
-        if float(miss @ np.linalg.solve(S, miss)) > 16.3:  # chi-square 3 dof, 99.9 %: a bad frame
+        if float(miss @ np.linalg.solve(S, miss)) > CHI2_3DOF_999:  # a bad frame
             return
         G = self._bias_P @ np.linalg.inv(S)
         b_hat = np.zeros(3) if self.bias is None else np.asarray(self.bias.gyroscope())
@@ -1337,19 +1339,16 @@ class DynamicSLAM:
                 track.filter.forget(cfg.rebase_var)  # before the gate: the new heading's place is let in
                 self.rebased += 1
             track.rebased = False
-            if cfg.target_gate > 0 and track.hits >= cfg.min_hits and track.filter is not None:
+            confirmed = track.hits >= cfg.min_hits
+            if cfg.target_gate > 0 and track.filter is not None and (confirmed or cfg.young_restart):
                 _, xp, Pp = track.filter.predict(t_s)
                 S = Pp[:3, :3] + (np.eye(3) * sigma**2 if cov is None else cov)
                 y = c - xp[:3]
                 if float(y @ np.linalg.solve(S, y)) > cfg.target_gate:
-                    self.gated += 1
-                    continue  # the track coasts on its prediction
-            elif cfg.young_restart and cfg.target_gate > 0 and track.filter is not None:
-                _, xp, Pp = track.filter.predict(t_s)
-                S = Pp[:3, :3] + (np.eye(3) * sigma**2 if cov is None else cov)
-                y = c - xp[:3]
-                if float(y @ np.linalg.solve(S, y)) > cfg.target_gate:  # its first masks were not this target's
-                    self.rows.drop(track.young_rows)
+                    if confirmed:
+                        self.gated += 1
+                        continue  # the track coasts on its prediction
+                    self.rows.drop(track.young_rows)  # a young track: its first masks were not this target's
                     if self.smoother is not None:
                         self.smoother.hist.pop(track.id, None)
                     track.filter, track.hits, track.young_rows = None, 0, []
@@ -1562,8 +1561,7 @@ class DynamicSLAM:
             for tag, a in assoc.items():
                 if tag not in boxes or tag in parts:
                     boxes[tag] = bbox(masks[tag])
-                mb = boxes[tag] if a.id != b.id else None
-                if mb is None or mb[0] >= gb[1] or gb[0] >= mb[1] or mb[2] >= gb[3] or gb[2] >= mb[3]:
+                if a.id == b.id or not boxes_overlap(boxes[tag], gb):
                     continue  # the boxes do not overlap: neither do the masks
                 y0, y1, x0, x1 = gb
                 n = int(np.count_nonzero(masks[tag][y0:y1, x0:x1] & g[y0:y1, x0:x1]))
@@ -1596,7 +1594,8 @@ class DynamicSLAM:
                 continue  # a new track: it may be B's target seen again, not a second one
             _, xa, Pa = a.filter.predict(t_s)
             p_a, y = xa[:3], xa[:3] - p_b
-            if np.linalg.norm(y) < SPLIT_MIN_APART_M or float(y @ np.linalg.solve(Pa[:3, :3] + Pb[:3, :3], y)) < 16.3:
+            d2 = float(y @ np.linalg.solve(Pa[:3, :3] + Pb[:3, :3], y))
+            if np.linalg.norm(y) < SPLIT_MIN_APART_M or d2 < CHI2_3DOF_999:
                 continue  # A's filter may be where B's is: one target with two tracks, not two targets
             if abs(zm - float(np.linalg.norm(p_a - cam))) <= abs(zm - r_b):
                 continue  # the depth there is as much A's: an occluder, not a merge
@@ -1653,7 +1652,7 @@ class DynamicSLAM:
                 S = P[:3, :3] + np.eye(3) * sigma**2
                 y = c - x[:3]
                 d2 = float(y @ np.linalg.solve(S, y))
-                if d2 < 16.3 and np.linalg.norm(y) < REID_MAX_M:  # chi-square, 3 dof, 99.9 %
+                if d2 < CHI2_3DOF_999 and np.linalg.norm(y) < REID_MAX_M:
                     cost[a, b] = d2
         if not np.isfinite(cost).any():
             return
