@@ -672,6 +672,7 @@ def fit_body(
     search: HeadingSearch | None = None,
     slewing: bool = False,
     research: HeadingSearch | None = None,
+    scenes: dict | None = None,
 ) -> BodyFit | None:
     """The centre of the class's body that best explains the mask and its depth, starting at c0
     (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells or
@@ -683,10 +684,17 @@ def fit_body(
     (``BodyTemplate.fanned``), and while searching, its direction turns the heading round when it
     points behind (``slew_direction``). ``research`` (with one heading in ``yaws``): a second
     search screened in the same view, from the same start, while the fit keeps that heading (a
-    settled heading checked again on larger views)."""
+    settled heading checked again on larger views). ``scenes``: a dict the caller keeps for one
+    view (this mask, depth and pose): the fit's grid of that view is built once and reused by the
+    view's other fits (the same results, less work)."""
     if slewing:
         tpl = tpl.fanned()
-    scene = _Scene(mask, depth, K, T_w_c, tpl.radius_m, tpl.voxel_m * CELL_VOXELS)
+    key = (tpl.radius_m, tpl.voxel_m)
+    scene = scenes.get(key) if scenes is not None else None
+    if scene is None:
+        scene = _Scene(mask, depth, K, T_w_c, tpl.radius_m, tpl.voxel_m * CELL_VOXELS)
+        if scenes is not None:
+            scenes[key] = scene
     tpl = tpl.coarse(CELL_VOXELS)
     if not scene.ok or not len(tpl.points):
         return None

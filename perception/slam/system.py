@@ -1439,6 +1439,7 @@ class DynamicSLAM:
         start = c
         if track.filter is not None and track.hits >= self.cfg.min_hits:
             start = track.filter.predict(self._t_s)[1][:3]
+        scenes = {}  # this view's fit grids, shared by its fits below
         fit = fit_body(
             tpl,
             mask,
@@ -1451,6 +1452,7 @@ class DynamicSLAM:
             # parked, never seen moving: a turret slews
             slewing=static and (track.heading is not None or oracle_R_cam_obj is not None),
             research=research,
+            scenes=scenes,
         )
         if research is not None and research.coarse == 0:  # the heading itself won: it stays
             track.heading.px, track.research = research.px, None
@@ -1465,7 +1467,9 @@ class DynamicSLAM:
                 # this view's centre with the new heading; if that explains the view better than the
                 # old heading's fit, the filter forgets the old heading's centres (_objects)
                 slewing = static and track.heading is not None
-                turned = fit_body(tpl, mask, depth, self.K, self.X[-1], start, (track.yaw,), slewing=slewing)
+                turned = fit_body(
+                    tpl, mask, depth, self.K, self.X[-1], start, (track.yaw,), slewing=slewing, scenes=scenes
+                )
                 if turned is not None and turned.cost < fit.cost:
                     track.rebased = True
                     fit = turned
@@ -1476,13 +1480,13 @@ class DynamicSLAM:
             and track.heading is not None
             and track.class_id not in SLEWING_CLASSES
         ):
-            alt = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (track.yaw + np.pi,))
+            alt = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (track.yaw + np.pi,), scenes=scenes)
             ref = None
             ray = fit.centre - self.X[-1][:3, 3]
             if self.cfg.flip_reflect and alt is not None and np.linalg.norm(ray) >= self.cfg.reflect_min_range_m:
                 # the heading mirrored in the plane across this view's ray (reflect_margin)
                 mirrored = 2 * np.arctan2(ray[1], ray[0]) + np.pi - track.yaw
-                ref = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (mirrored,))
+                ref = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (mirrored,), scenes=scenes)
             if alt is not None:
                 n = self.cfg.flip_views
                 row = (fit.cost, alt.cost, ref.cost if ref is not None else np.inf)
@@ -1518,7 +1522,9 @@ class DynamicSLAM:
                 if fv @ ahead < -self.cfg.tank_front_cos * np.linalg.norm(fv):  # the gun points behind
                     track.yaw = float((track.yaw + np.pi) % (2 * np.pi))
                     self.flips += 1
-                    turned = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (track.yaw,), slewing=True)
+                    turned = fit_body(
+                        tpl, mask, depth, self.K, self.X[-1], fit.centre, (track.yaw,), slewing=True, scenes=scenes
+                    )
                     fit = turned if turned is not None else fit  # this view's centre with the turned hull
         # the centroid of a target cut by the image border is metres off: there the fit is
         # checked against its start (the track's prediction) instead
