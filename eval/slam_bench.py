@@ -1,7 +1,7 @@
 """SLAM speed and memory over a long run (issue: >= 10 frames/s at 640x480 on 2 cores with the
 priors precomputed; memory flat over 2,000 frames, the window bounds it).
 
-    python -m eval.slam_bench [--scenario endurance] [--frames 2000] [--priors gt] [--out DIR]
+    python -m eval.slam_bench [--scenario endurance] [--frames 2000] [--priors gt] [--out DIR] [--set KEY=VALUE ...]
 
 Generates the scenario once into the benchmark cache (or reuses it), runs `bfm slam`'s
 DynamicSLAM over it and samples the process's resident memory every ``--every`` frames. Prints
@@ -40,6 +40,7 @@ def slam_bench(
     progress: bool = True,
     limit: int | None = None,
     read_ahead: int = 2,
+    settings: dict | None = None,
 ) -> dict:
     from eval.bench import sequence_for
     from perception.slam.system import DynamicSLAM, SlamConfig, open_priors
@@ -47,7 +48,7 @@ def slam_bench(
 
     seq_dir, reused = sequence_for(scenario, frames, Path(cache), progress)
     seq = fmt.Sequence(seq_dir)
-    cfg = SlamConfig(imu=imu).resolved()
+    cfg = SlamConfig(**{"imu": imu, **(settings or {})}).resolved()
     src = open_priors(seq, priors)
     slam = DynamicSLAM(seq.meta, cfg, imu=seq.imu())
     n = min(seq.n, limit) if limit else seq.n
@@ -89,6 +90,7 @@ def slam_bench(
         "priors": priors,
         "imu": imu,
         "read_ahead": read_ahead,
+        "settings": settings or {},
         "slam_fps": r["fps"],
         "loop_fps_with_reading": n / wall,
         "median_ms_per_stage": timing,
@@ -118,8 +120,23 @@ def main(argv: list[str] | None = None) -> int:
         default=2,
         help="frames read and prepared ahead on two threads (0: all in the SLAM thread; frames/s excludes reading)",
     )
+    p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="SlamConfig fields, as `bfm slam --set`")
     a = p.parse_args(argv)
-    r = slam_bench(a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet, a.limit, a.read_ahead)
+    from eval.sweep import parse_settings
+
+    try:
+        settings = parse_settings(a.set)
+        if "imu" in settings:
+            raise ValueError("--set imu: use --imu")
+        from perception.slam.system import SlamConfig
+
+        SlamConfig(**{"imu": a.imu, **settings}).resolved()  # a value the config refuses: before any work
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    r = slam_bench(
+        a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet, a.limit, a.read_ahead, settings
+    )
     pts = r["rss_mb"]
     marks = [pts[0], pts[len(pts) // 4], pts[len(pts) // 2], pts[-1]]
     print(

@@ -72,7 +72,7 @@ from perception.slam.objects import (
 )
 from perception.slam.shapes import DEFAULT_OFFSETS, corrected_centre, load_offsets
 from perception.stereo.refine import bbox, refine_mask_depth, refine_point_depth
-from perception.stereo.sgm import SGMStereo
+from perception.stereo.sgm import SGMParams, SGMStereo
 from sim import format as fmt
 from sim.geometry import inv_T, make_T, so3_log
 
@@ -480,6 +480,15 @@ class SlamConfig:
     # convoy 0.009 (0.011) -> 0.010 (0.023), air-threat 0.150 (0.235) unchanged (no keypoints
     # that near)
     stereo_subpixel: bool = True
+    # SGM's disparity range (px, a multiple of 16; the nearest depth it sees is fx b / range: 1.6 m
+    # at 96, 2.4 m at 64). SGM gives no depth in the image's leftmost `range` columns. Session 30,
+    # 64 against 96 (`python -m eval.sweep --set stereo_disparities=64`, the 24 with GT priors, whose
+    # nearest true disparity is 54 px): SGM alone 67 -> 55 ms a frame, but slam_bench in turn 8.9 /
+    # 8.7 -> 8.7 / 8.1 frames/s (within the machine's noise); IDF1 median 0.920 -> 0.951 (targets at
+    # the left edge measured), ATE median 3.7 -> 3.6 mm, but target RMSE median / mean
+    # 0.361 / 0.515 -> 0.417 / 0.619 m: parked targets' heading searches settle elsewhere on the few
+    # pixels that change (README, session 30). Left at 96, so that earlier figures stay comparable.
+    stereo_disparities: int = 96
     # each flow-guided match moved to where Lucas-Kanade (9x9 px, one level) puts it, started at the
     # flow's (or the snapped keypoint's) position (frontend.klt_refine): DIS flow is smooth by
     # design and left the learned-priors trajectory of the CI gate's `default` 0.37 % short. ATE,
@@ -546,6 +555,10 @@ class SlamConfig:
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
+        if self.stereo_disparities <= 0 or self.stereo_disparities % 16:
+            raise ValueError(
+                f"stereo_disparities must be a positive multiple of 16 (SGM's range, px), got {self.stereo_disparities}"
+            )
         if self.far_depth_m < self.max_depth_m:
             raise ValueError(
                 f"far_depth_m ({self.far_depth_m}) must be >= max_depth_m ({self.max_depth_m}); "
@@ -679,7 +692,12 @@ class DynamicSLAM:
 
     # ------------------------------------------------------------------ helpers
     def _new_stereo(self) -> SGMStereo:
-        return SGMStereo(self.K[0, 0], self.meta.baseline_m, subpixel="default" if self.cfg.stereo_subpixel else None)
+        return SGMStereo(
+            self.K[0, 0],
+            self.meta.baseline_m,
+            SGMParams(num_disparities=self.cfg.stereo_disparities),
+            subpixel="default" if self.cfg.stereo_subpixel else None,
+        )
 
     def _tic(self):
         return time.perf_counter()

@@ -84,6 +84,21 @@ class SGMStereo:
         return depth
 
 
+# SGM params a sub-pixel table does not depend on: the range only bounds the disparities searched.
+# The table relearned with 64 on the data of the shipped one (96) differs from it by 0.014 px at
+# most, 0.002 px on average over its 32 entries (session 30, `python -m perception.stereo.subpixel
+# --data runs/data/shapes-v1` with each range).
+RANGE_FREE = ("num_disparities",)
+
+
+def _same_matcher(learned: dict, params: SGMParams) -> bool:
+    """Whether a table learned for the SGM params ``learned`` fits ``params``."""
+    mine = params.to_dict()
+    return {k: v for k, v in learned.items() if k not in RANGE_FREE} == {
+        k: v for k, v in mine.items() if k not in RANGE_FREE
+    }
+
+
 def _subpixel_table(subpixel, params: SGMParams):
     from perception.stereo.subpixel import DEFAULT_SUBPIXEL, SubpixelTable, load_table
 
@@ -93,9 +108,9 @@ def _subpixel_table(subpixel, params: SGMParams):
         if not DEFAULT_SUBPIXEL.is_file():
             return None
         table = load_table(DEFAULT_SUBPIXEL)
-        return table if table.sgm == params.to_dict() else None
+        return table if _same_matcher(table.sgm, params) else None
     table = subpixel if isinstance(subpixel, SubpixelTable) else load_table(subpixel)
-    if table.sgm != params.to_dict():
+    if not _same_matcher(table.sgm, params):
         raise ValueError(
             f"the sub-pixel table was learned for other SGM params ({table.sgm}) than these ({params.to_dict()}); "
             "relearn it with `python -m perception.stereo.subpixel` or pass subpixel=None"

@@ -136,3 +136,16 @@ def test_a_sweep_sums_the_error_budgets_of_its_sequences():
     assert b["parked_later"]["share"] == pytest.approx(48.0 / 96.0)
     assert s["scenarios"]["urban"]["error_budget"] is None
     assert s["error_budget"] == b  # the only scenario with a budget
+
+
+def test_slam_bench_refuses_a_wrong_setting_before_it_runs(tmp_path, capsys):
+    from eval.slam_bench import main
+
+    argv = ["--cache", str(tmp_path / "c"), "--out", str(tmp_path / "o"), "--quiet", "--set"]
+    assert main([*argv, "stereo_disparity=64"]) == 2
+    assert "stereo_disparity: not a SlamConfig field" in capsys.readouterr().err
+    assert main([*argv, "imu=off"]) == 2
+    assert "use --imu" in capsys.readouterr().err
+    assert main([*argv, "stereo_disparities=40"]) == 2
+    assert "multiple of 16" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists() and not (tmp_path / "o").exists()

@@ -843,3 +843,32 @@ def test_gyro_bias_filter_is_honest_when_its_rotation_sigma_matches_the_errors(s
         assert taken == 60 and np.abs(z).max() < 3.0, (taken, z)
     else:
         assert taken <= 56, (taken, z)
+
+
+def test_sgm_disparity_range_is_a_config_field_and_keeps_the_subpixel_table():
+    """`stereo_disparities` sets SLAM's SGM range: a narrower one gives depth nearer the image's
+    left edge (SGM has none in the leftmost `range` columns), the shipped sub-pixel table still
+    applies (it does not depend on the range), and a range that is not a multiple of 16 is refused."""
+    from types import SimpleNamespace
+
+    from perception.slam.system import DynamicSLAM, SlamConfig
+
+    rng = np.random.default_rng(3)
+    tex = cv2.GaussianBlur(rng.integers(0, 255, (120, 260)).astype(np.uint8), (3, 3), 0)
+    left = np.repeat(tex[:, 0:240, None], 3, axis=2)
+    right = np.repeat(tex[:, 10:250, None], 3, axis=2)  # every pixel 10 px of disparity
+
+    def stereo(n):
+        me = SimpleNamespace(K=np.diag([381.0, 381.0, 1.0]), meta=SimpleNamespace(baseline_m=0.4))
+        me.cfg = SlamConfig(stereo_disparities=n).resolved()
+        return DynamicSLAM._new_stereo(me)
+
+    wide, narrow = stereo(96), stereo(64)
+    assert narrow.params.num_disparities == 64 and narrow.subpixel is not None and wide.subpixel is not None
+    dw, dn = wide.disparity(left, right), narrow.disparity(left, right)
+    band = (slice(10, 110), slice(70, 90))  # columns only the narrower range covers
+    assert (dw[band] < 0.5).all()
+    assert np.median(np.abs(dn[band] - 10.0)) < 0.2
+    for bad in (0, 40):
+        with pytest.raises(ValueError, match="stereo_disparities"):
+            SlamConfig(stereo_disparities=bad).resolved()
