@@ -167,7 +167,9 @@ class PriorsComputer:
         flow: str = "dis",
         device: str | None = None,
         flow_weights: str | Path | None = None,
+        stereo_params=None,
     ):
+        """stereo_params: the SGM's SGMParams (default: SGMParams())."""
         from perception.flow.dis import DISFlow
         from perception.stereo.sgm import SGMStereo
 
@@ -186,7 +188,7 @@ class PriorsComputer:
             raise ValueError(f"unknown flow method '{flow}'; choose dis or raft")
         self.flow_name = flow
         self.K = np.asarray(K, float)
-        self.stereo = SGMStereo(K[0, 0], baseline_m)
+        self.stereo = SGMStereo(K[0, 0], baseline_m, stereo_params)
         self.timings: dict[str, list[float]] = {"segmentation": [], "flow": [], "stereo": []}
 
     def settings(self) -> dict:
@@ -281,8 +283,10 @@ def compute_priors(
     progress: bool = True,
     device: str | None = None,
     flow_weights: str | Path | None = None,
+    stereo_params=None,
 ) -> dict:
-    """Write the priors of a sequence; returns {"root", "frames", "timing_ms_per_frame"}."""
+    """Write the priors of a sequence; returns {"root", "frames", "timing_ms_per_frame"}.
+    stereo_params: the SGM's SGMParams (default: SGMParams())."""
     import shutil
     import sys
 
@@ -292,7 +296,7 @@ def compute_priors(
         if not overwrite:
             raise ValueError(f"{root} already holds priors; pass --overwrite to replace them, or choose another --name")
         shutil.rmtree(root)
-    computer = PriorsComputer(seq.meta.K, seq.meta.baseline_m, seg_weights, flow, device, flow_weights)
+    computer = PriorsComputer(seq.meta.K, seq.meta.baseline_m, seg_weights, flow, device, flow_weights, stereo_params)
     max_range = float(seq.meta.raw.get("max_range_m", 300.0))
     bar = None
     if progress:

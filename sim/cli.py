@@ -142,6 +142,11 @@ def cmd_priors(a: argparse.Namespace) -> int:
             f"segmentation weights {weights} do not exist; train them with `bfm train-seg`, "
             "or pass --seg-weights none for flow and stereo only"
         )
+    from perception.stereo.sgm import SGMParams
+
+    if a.stereo_disparities <= 0 or a.stereo_disparities % 16:
+        raise ValueError(f"--stereo-disparities must be a positive multiple of 16, got {a.stereo_disparities}")
+    stereo = SGMParams(num_disparities=a.stereo_disparities, pad_left=a.stereo_pad_left)
     if a.serve:
         from perception.priors import PriorsComputer, sequence_frames
         from perception.protocol import parse_address, serve
@@ -149,7 +154,9 @@ def cmd_priors(a: argparse.Namespace) -> int:
 
         seq = Sequence(a.seq)
         parse_address(a.serve)
-        computer = PriorsComputer(seq.meta.K, seq.meta.baseline_m, weights, a.flow, flow_weights=a.flow_weights)
+        computer = PriorsComputer(
+            seq.meta.K, seq.meta.baseline_m, weights, a.flow, flow_weights=a.flow_weights, stereo_params=stereo
+        )
 
         def frames(start: int):
             for fp in sequence_frames(seq, computer):
@@ -163,7 +170,14 @@ def cmd_priors(a: argparse.Namespace) -> int:
     from perception.priors import compute_priors
 
     r = compute_priors(
-        a.seq, a.name, weights, a.flow, overwrite=a.overwrite, progress=not a.quiet, flow_weights=a.flow_weights
+        a.seq,
+        a.name,
+        weights,
+        a.flow,
+        overwrite=a.overwrite,
+        progress=not a.quiet,
+        flow_weights=a.flow_weights,
+        stereo_params=stereo,
     )
     ms = ", ".join(f"{k} {v:.1f}" for k, v in r["timing_ms_per_frame"].items())
     print(f"wrote {r['root']}: {r['frames']} frames; ms/frame: {ms}")
@@ -366,6 +380,12 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--serve", metavar="HOST:PORT", help="stream the priors over TCP instead of writing files")
     pr.add_argument("--clients", type=int, default=None, help="with --serve: stop after this many clients")
     pr.add_argument("--overwrite", action="store_true", help="replace priors of the same name")
+    pr.add_argument("--stereo-disparities", type=int, default=96, help="SGM's disparity range, px (a multiple of 16)")
+    pr.add_argument(
+        "--stereo-pad-left",
+        action="store_true",
+        help="SGM depth up to the image's left edge (as `bfm slam --set stereo_pad_left=true`)",
+    )
     pr.add_argument("--quiet", action="store_true")
     pr.set_defaults(fn=cmd_priors)
     tf = sub.add_parser("train-flow", help="train RAFT on the simulator's ground-truth flow (resumable)")

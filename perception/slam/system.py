@@ -489,6 +489,12 @@ class SlamConfig:
     # 0.361 / 0.515 -> 0.417 / 0.619 m: parked targets' heading searches settle elsewhere on the few
     # pixels that change (README, session 30). Left at 96, so that earlier figures stay comparable.
     stereo_disparities: int = 96
+    # SGM matched with `stereo_disparities` black columns added on the left (SGMParams.pad_left):
+    # depth in the leftmost columns too, wherever the right camera sees the point. Session 30, the
+    # 24 with GT priors: ATE median 3.7 -> 2.8 mm, IDF1 median 0.920 -> 0.972, target RMSE median /
+    # mean 0.361 / 0.515 -> 0.492 / 0.590 m (more rows, at the left edge, and parked targets'
+    # headings; README). Off until the learned priors' depth is computed with it too.
+    stereo_pad_left: bool = False
     # each flow-guided match moved to where Lucas-Kanade (9x9 px, one level) puts it, started at the
     # flow's (or the snapped keypoint's) position (frontend.klt_refine): DIS flow is smooth by
     # design and left the learned-priors trajectory of the CI gate's `default` 0.37 % short. ATE,
@@ -695,7 +701,7 @@ class DynamicSLAM:
         return SGMStereo(
             self.K[0, 0],
             self.meta.baseline_m,
-            SGMParams(num_disparities=self.cfg.stereo_disparities),
+            SGMParams(num_disparities=self.cfg.stereo_disparities, pad_left=self.cfg.stereo_pad_left),
             subpixel="default" if self.cfg.stereo_subpixel else None,
         )
 

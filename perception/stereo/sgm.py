@@ -23,6 +23,11 @@ class SGMParams:
     disp12_max_diff: int = 1
     mode: str = "sgbm3way"  # sgbm | sgbm3way | hh
     min_disparity_px: float = 0.5  # below this the depth is too uncertain to report
+    # SGBM leaves the leftmost num_disparities columns without a disparity (it searches the whole
+    # range for every pixel). With pad_left the pair is matched with that many black columns added
+    # on the left, and a pixel keeps its disparity d where d <= its column (its match then lies in
+    # the right image): depth up to the left edge wherever the right camera sees the point.
+    pad_left: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -63,7 +68,14 @@ class SGMStereo:
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         gl = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
         gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+        n = self.params.num_disparities if self.params.pad_left else 0
+        if n:
+            gl = cv2.copyMakeBorder(gl, 0, 0, n, 0, cv2.BORDER_CONSTANT, value=0)
+            gr = cv2.copyMakeBorder(gr, 0, 0, n, 0, cv2.BORDER_CONSTANT, value=0)
         d = self.matcher.compute(gl, gr).astype(np.float32) / 16.0
+        if n:
+            d = np.ascontiguousarray(d[:, n:])
+            d[d > np.arange(d.shape[1], dtype=np.float32)] = -1.0  # its match would lie left of the right image
         return self.subpixel.apply(d) if self.subpixel is not None else d
 
     def settings(self) -> dict:
@@ -84,11 +96,12 @@ class SGMStereo:
         return depth
 
 
-# SGM params a sub-pixel table does not depend on: the range only bounds the disparities searched.
+# SGM params a sub-pixel table does not depend on: the range only bounds the disparities searched,
+# and the padding only adds the columns SGBM leaves out.
 # The table relearned with 64 on the data of the shipped one (96) differs from it by 0.014 px at
 # most, 0.002 px on average over its 32 entries (session 30, `python -m perception.stereo.subpixel
 # --data runs/data/shapes-v1` with each range).
-RANGE_FREE = ("num_disparities",)
+RANGE_FREE = ("num_disparities", "pad_left")
 
 
 def _same_matcher(learned: dict, params: SGMParams) -> bool:

@@ -76,3 +76,20 @@ def test_priors_cli_errors(seq_dir, capsys):
     assert "--overwrite" in capsys.readouterr().err
     assert main(["priors", "--seq", str(seq_dir), "--seg-weights", "none", "--serve", "nohost"]) == 2
     assert "HOST:PORT" in capsys.readouterr().err
+
+
+def test_priors_cli_stereo_settings(seq_dir, capsys):
+    """`bfm priors --stereo-pad-left` computes SGM depth up to the left edge (priors.json records
+    it, and the strip SGBM leaves out gets depth); a disparity range SGBM cannot take is refused."""
+    import json
+
+    assert main(["priors", "--seq", str(seq_dir), "--seg-weights", "none", "--stereo-disparities", "40"]) == 2
+    assert "multiple of 16" in capsys.readouterr().err
+    argv = ["priors", "--seq", str(seq_dir), "--seg-weights", "none", "--quiet", "--stereo-pad-left"]
+    assert main([*argv, "--name", "padded"]) == 0
+    stereo = json.loads((seq_dir / "priors" / "padded" / "priors.json").read_text())["settings"]["stereo"]
+    assert stereo["pad_left"] is True and stereo["subpixel"] is not None
+    from sim.format import Priors
+
+    d = Priors(seq_dir, "padded").depth_m(1)
+    assert (d[:, 40:96] > 0).mean() > 0.3  # no depth at all there unpadded (96 disparities)

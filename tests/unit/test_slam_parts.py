@@ -847,8 +847,9 @@ def test_gyro_bias_filter_is_honest_when_its_rotation_sigma_matches_the_errors(s
 
 def test_sgm_disparity_range_is_a_config_field_and_keeps_the_subpixel_table():
     """`stereo_disparities` sets SLAM's SGM range: a narrower one gives depth nearer the image's
-    left edge (SGM has none in the leftmost `range` columns), the shipped sub-pixel table still
-    applies (it does not depend on the range), and a range that is not a multiple of 16 is refused."""
+    left edge (SGM has none in the leftmost `range` columns), `stereo_pad_left` gives it up to the
+    edge, the shipped sub-pixel table still applies to both, and a range that is not a multiple of
+    16 is refused."""
     from types import SimpleNamespace
 
     from perception.slam.system import DynamicSLAM, SlamConfig
@@ -858,9 +859,9 @@ def test_sgm_disparity_range_is_a_config_field_and_keeps_the_subpixel_table():
     left = np.repeat(tex[:, 0:240, None], 3, axis=2)
     right = np.repeat(tex[:, 10:250, None], 3, axis=2)  # every pixel 10 px of disparity
 
-    def stereo(n):
+    def stereo(n, pad=False):
         me = SimpleNamespace(K=np.diag([381.0, 381.0, 1.0]), meta=SimpleNamespace(baseline_m=0.4))
-        me.cfg = SlamConfig(stereo_disparities=n).resolved()
+        me.cfg = SlamConfig(stereo_disparities=n, stereo_pad_left=pad).resolved()
         return DynamicSLAM._new_stereo(me)
 
     wide, narrow = stereo(96), stereo(64)
@@ -869,6 +870,13 @@ def test_sgm_disparity_range_is_a_config_field_and_keeps_the_subpixel_table():
     band = (slice(10, 110), slice(70, 90))  # columns only the narrower range covers
     assert (dw[band] < 0.5).all()
     assert np.median(np.abs(dn[band] - 10.0)) < 0.2
+    # padded, the pair is matched up to the left edge, where the match lies in the right image
+    padded = stereo(96, pad=True)
+    assert padded.subpixel is not None
+    dp = padded.disparity(left, right)
+    assert (dp[10:110, :10] < 0.5).all()  # a disparity of 10 px: columns 0-9 have no match
+    assert np.median(np.abs(dp[10:110, 14:90] - 10.0)) < 0.2
+    assert np.median(np.abs(dp[10:110, 100:230] - dw[10:110, 100:230])) < 0.05
     for bad in (0, 40):
         with pytest.raises(ValueError, match="stereo_disparities"):
             SlamConfig(stereo_disparities=bad).resolved()
