@@ -144,9 +144,10 @@ def cmd_priors(a: argparse.Namespace) -> int:
         )
     from perception.stereo.sgm import SGMParams
 
-    if a.stereo_disparities <= 0 or a.stereo_disparities % 16:
-        raise ValueError(f"--stereo-disparities must be a positive multiple of 16, got {a.stereo_disparities}")
-    stereo = SGMParams(num_disparities=a.stereo_disparities, pad_left=a.stereo_pad_left)
+    try:  # before the model loads and any priors of that name are replaced
+        stereo = SGMParams(num_disparities=a.stereo_disparities, pad_left=a.stereo_pad_left)
+    except ValueError as e:
+        raise ValueError(f"--stereo-disparities: {e}") from None
     if a.serve:
         from perception.priors import PriorsComputer, sequence_frames
         from perception.protocol import parse_address, serve

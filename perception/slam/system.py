@@ -561,10 +561,10 @@ class SlamConfig:
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
-        if self.stereo_disparities <= 0 or self.stereo_disparities % 16:
-            raise ValueError(
-                f"stereo_disparities must be a positive multiple of 16 (SGM's range, px), got {self.stereo_disparities}"
-            )
+        try:
+            SGMParams(num_disparities=self.stereo_disparities)
+        except ValueError as e:
+            raise ValueError(f"stereo_disparities (SGM's range, px): {e}") from None
         if self.far_depth_m < self.max_depth_m:
             raise ValueError(
                 f"far_depth_m ({self.far_depth_m}) must be >= max_depth_m ({self.max_depth_m}); "

@@ -29,6 +29,12 @@ class SGMParams:
     # the right image): depth up to the left edge wherever the right camera sees the point.
     pad_left: bool = False
 
+    def __post_init__(self):
+        if self.num_disparities % 16 or self.num_disparities <= 0:
+            raise ValueError(f"num_disparities must be a positive multiple of 16, got {self.num_disparities}")
+        if self.mode not in MODES:
+            raise ValueError(f"unknown SGM mode '{self.mode}'; choose one of {', '.join(MODES)}")
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -45,10 +51,6 @@ class SGMStereo:
 
     def __init__(self, fx: float, baseline_m: float, params: SGMParams | None = None, subpixel="default"):
         p = params or SGMParams()
-        if p.num_disparities % 16 or p.num_disparities <= 0:
-            raise ValueError(f"num_disparities must be a positive multiple of 16, got {p.num_disparities}")
-        if p.mode not in MODES:
-            raise ValueError(f"unknown SGM mode '{p.mode}'; choose one of {', '.join(MODES)}")
         self.fx, self.baseline_m, self.params = float(fx), float(baseline_m), p
         bs = p.block_size
         self.matcher = cv2.StereoSGBM_create(
@@ -101,14 +103,14 @@ class SGMStereo:
 # The table relearned with 64 on the data of the shipped one (96) differs from it by 0.014 px at
 # most, 0.002 px on average over its 32 entries (session 30, `python -m perception.stereo.subpixel
 # --data runs/data/shapes-v1` with each range).
-RANGE_FREE = ("num_disparities", "pad_left")
+TABLE_FREE_PARAMS = ("num_disparities", "pad_left")
 
 
 def _same_matcher(learned: dict, params: SGMParams) -> bool:
     """Whether a table learned for the SGM params ``learned`` fits ``params``."""
     mine = params.to_dict()
-    return {k: v for k, v in learned.items() if k not in RANGE_FREE} == {
-        k: v for k, v in mine.items() if k not in RANGE_FREE
+    return {k: v for k, v in learned.items() if k not in TABLE_FREE_PARAMS} == {
+        k: v for k, v in mine.items() if k not in TABLE_FREE_PARAMS
     }
 
 

@@ -878,5 +878,9 @@ def test_sgm_disparity_range_is_a_config_field_and_keeps_the_subpixel_table():
     assert np.median(np.abs(dp[10:110, 14:90] - 10.0)) < 0.2
     assert np.median(np.abs(dp[10:110, 100:230] - dw[10:110, 100:230])) < 0.05
     for bad in (0, 40):
-        with pytest.raises(ValueError, match="stereo_disparities"):
+        with pytest.raises(ValueError, match="stereo_disparities.*multiple of 16"):
             SlamConfig(stereo_disparities=bad).resolved()
+    from perception.stereo.sgm import SGMParams
+
+    with pytest.raises(ValueError, match="unknown SGM mode 'fast'"):
+        SGMParams(mode="fast")
