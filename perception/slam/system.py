@@ -493,7 +493,8 @@ class SlamConfig:
     # depth in the leftmost columns too, wherever the right camera sees the point. Session 30, the
     # 24 with GT priors: ATE median 3.7 -> 2.8 mm, IDF1 median 0.920 -> 0.972, target RMSE median /
     # mean 0.361 / 0.515 -> 0.492 / 0.590 m (more rows, at the left edge, and parked targets'
-    # headings; README). Off until the learned priors' depth is computed with it too.
+    # headings; README); learned priors with padded depth (`bfm priors --stereo-pad-left`), all 24:
+    # IDF1 0.786 -> 0.833, target RMSE 0.649 / 0.808 -> 0.688 / 0.828 m (better on 16). Off.
     stereo_pad_left: bool = False
     # each flow-guided match moved to where Lucas-Kanade (9x9 px, one level) puts it, started at the
     # flow's (or the snapped keypoint's) position (frontend.klt_refine): DIS flow is smooth by
