@@ -46,9 +46,9 @@ def slam_bench(
     from perception.slam.system import DynamicSLAM, SlamConfig, open_priors
     from sim import format as fmt
 
+    cfg = SlamConfig(**{"imu": imu, **(settings or {})}).resolved()  # a value it refuses: before any work
     seq_dir, reused = sequence_for(scenario, frames, Path(cache), progress)
     seq = fmt.Sequence(seq_dir)
-    cfg = SlamConfig(**{"imu": imu, **(settings or {})}).resolved()
     src = open_priors(seq, priors)
     slam = DynamicSLAM(seq.meta, cfg, imu=seq.imu())
     n = min(seq.n, limit) if limit else seq.n
@@ -128,15 +128,12 @@ def main(argv: list[str] | None = None) -> int:
         settings = parse_settings(a.set)
         if "imu" in settings:
             raise ValueError("--set imu: use --imu")
-        from perception.slam.system import SlamConfig
-
-        SlamConfig(**{"imu": a.imu, **settings}).resolved()  # a value the config refuses: before any work
+        r = slam_bench(
+            a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet, a.limit, a.read_ahead, settings
+        )
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    r = slam_bench(
-        a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet, a.limit, a.read_ahead, settings
-    )
     pts = r["rss_mb"]
     marks = [pts[0], pts[len(pts) // 4], pts[len(pts) // 2], pts[-1]]
     print(

@@ -483,7 +483,7 @@ class SlamConfig:
     # SGM's disparity range (px, a multiple of 16; the nearest depth it sees is fx b / range: 1.6 m
     # at 96, 2.4 m at 64). SGM gives no depth in the image's leftmost `range` columns. Session 30,
     # 64 against 96 (`python -m eval.sweep --set stereo_disparities=64`, the 24 with GT priors, whose
-    # nearest true disparity is 54 px): SGM alone 67 -> 55 ms a frame, but slam_bench in turn 8.9 /
+    # nearest true disparity is 54 px): SGM alone 67 -> 55 ms (a throwaway timing), slam_bench in turn 8.9 /
     # 8.7 -> 8.7 / 8.1 frames/s (within the machine's noise); IDF1 median 0.920 -> 0.951 (targets at
     # the left edge measured), ATE median 3.7 -> 3.6 mm, but target RMSE median / mean
     # 0.361 / 0.515 -> 0.417 / 0.619 m: parked targets' heading searches settle elsewhere on the few

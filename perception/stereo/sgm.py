@@ -102,16 +102,17 @@ class SGMStereo:
 # and the padding only adds the columns SGBM leaves out.
 # The table relearned with 64 on the data of the shipped one (96) differs from it by 0.014 px at
 # most, 0.002 px on average over its 32 entries (session 30, `python -m perception.stereo.subpixel
-# --data runs/data/shapes-v1` with each range).
+# --data runs/data/shapes-v1`, at 64 through a throwaway patch of the default range).
 TABLE_FREE_PARAMS = ("num_disparities", "pad_left")
 
 
 def _same_matcher(learned: dict, params: SGMParams) -> bool:
     """Whether a table learned for the SGM params ``learned`` fits ``params``."""
-    mine = params.to_dict()
-    return {k: v for k, v in learned.items() if k not in TABLE_FREE_PARAMS} == {
-        k: v for k, v in mine.items() if k not in TABLE_FREE_PARAMS
-    }
+
+    def matcher(p: dict) -> dict:
+        return {k: v for k, v in p.items() if k not in TABLE_FREE_PARAMS}
+
+    return matcher(learned) == matcher(params.to_dict())
 
 
 def _subpixel_table(subpixel, params: SGMParams):
