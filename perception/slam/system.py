@@ -387,6 +387,11 @@ class SlamConfig:
     # the offset-corrected centroid; "" = the centroid alone
     body_templates: str = str(DEFAULT_TEMPLATES)
     body_yaws: int = 12  # headings screened while a target's heading is unknown
+    # where that circle of headings starts (deg; the first is this, the next 360 / body_yaws on).
+    # The grid's phase is arbitrary, but a parked target's discrete choice can fall either way
+    # with it: `python -m eval.draws --draw heading_phase_deg=0,7.5,15,22.5` judges a change over
+    # several phases (README, session 31)
+    heading_phase_deg: float = 0.0
     # a mask cut by the image border whose body fit fails: its centroid still measures the target
     # (True), or the track takes nothing from it and keeps its vote (False). A target entering the
     # view shows a sliver whose centroid is metres off (convoy seed 14: a truck's first 48 px at
@@ -594,6 +599,8 @@ class SlamConfig:
             return SlamConfig(**{**asdict(self), "imu": "off", "use_flow": False, "use_masks": False})
         if self.body_yaws < 1:
             raise ValueError(f"body_yaws must be >= 1, got {self.body_yaws}")
+        if not np.isfinite(self.heading_phase_deg):
+            raise ValueError(f"heading_phase_deg must be a finite angle (deg), got {self.heading_phase_deg}")
         if self.imu == "tight" and self.backend != "window":
             return SlamConfig(**{**asdict(self), "backend": "window"})  # the IMU factors live in the window
         return self
@@ -1443,7 +1450,7 @@ class DynamicSLAM:
             track.heading = track.research = None  # it drives: it heads where it goes, and its turret is fixed
         elif track.yaw is None:
             if track.heading is None or (not cut and not track.heading.whole):
-                track.heading = HeadingSearch(self.cfg.body_yaws)
+                track.heading = HeadingSearch(self.cfg.body_yaws, start=np.radians(self.cfg.heading_phase_deg))
             if track.heading.done:
                 track.yaw = track.heading.best
             else:

@@ -258,6 +258,29 @@ def test_read_ahead_thread_gives_the_same_run(seq_dir):
         assert runs[0][1] == other[1] and len(other[1]) > 0
 
 
+def test_the_heading_search_starts_its_circle_at_the_configured_phase(seq_dir, monkeypatch):
+    """SlamConfig.heading_phase_deg reaches the heading searches of the targets never seen
+    moving (eval.draws draws it)."""
+    from perception.slam import system
+    from perception.slam.system import DynamicSLAM, open_priors
+
+    starts = []
+
+    class Recording(system.HeadingSearch):
+        def __init__(self, n, *args, start=0.0, **kw):
+            starts.append(start)
+            super().__init__(n, *args, start=start, **kw)
+
+    monkeypatch.setattr(system, "HeadingSearch", Recording)
+    seq = fmt.Sequence(seq_dir)
+    src = open_priors(seq, "gt")
+    DynamicSLAM(
+        seq.meta, SlamConfig(heading_phase_deg=15.0, research_growth=0, research_growth_tank=0), imu=seq.imu()
+    ).run(seq, src, progress=False, read_ahead=0)
+    src.close()
+    assert starts and all(s == pytest.approx(np.radians(15.0)) for s in starts)
+
+
 def test_loose_mode_estimates_the_gyro_bias_from_the_visual_rotations(long_seq, tmp_path):
     """The simulated gyro carries a bias of a few mrad/s (gt/imu_bias.csv); loose mode's
     estimate from the visual rotations (on by default) comes within half of it over 24 frames

@@ -554,3 +554,18 @@ def test_a_settled_heading_is_searched_again_once_the_mask_has_grown(grown):
         assert sum(rebased) == 1 and errors[k] < 0.5 * np.mean(errors[:k]), np.round(errors, 2)
     else:
         assert tr.yaw == yaw + np.pi / 2 and slam.researched == 0 and tr.research is None and not any(rebased)
+
+
+def test_the_heading_grids_phase_is_a_config_field():
+    """`heading_phase_deg` starts the circle of screened headings there (a draw for eval.draws);
+    0 is the grid as before; a non-finite phase is refused."""
+    from perception.slam.system import SlamConfig
+
+    base, turned = (
+        HeadingSearch(12),
+        HeadingSearch(12, start=np.radians(SlamConfig(heading_phase_deg=15.0).heading_phase_deg)),
+    )
+    np.testing.assert_allclose(np.degrees(base.yaws), np.arange(0, 360, 30), atol=1e-9)
+    np.testing.assert_allclose(np.degrees(turned.yaws), np.arange(15, 375, 30) % 360, atol=1e-9)
+    with pytest.raises(ValueError, match="heading_phase_deg must be a finite angle"):
+        SlamConfig(heading_phase_deg=float("inf")).resolved()
