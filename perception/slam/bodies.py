@@ -73,6 +73,14 @@ MIN_SWEPT = 0.03
 CARVE_MARGIN_M = 0.3  # a ray passing this far beyond a voxel sees it empty
 OUTLIER_M = 1.5  # silhouette mismatches farther from the body than this are not its own
 SCREEN_ITERATIONS = 6  # per heading hypothesis (with 3 the parked launcher of default came out 180 deg off)
+# a fit's cost: the silhouette's mismatched cells per mask cell + this x the depth residual's RMS
+# over the body's radius (SlamConfig.body_depth_weight; what it decides is the heading search's
+# choice and the half-turn, mirror and rebase checks, not where a fit goes). Session 31, over four
+# phases of the heading grid (`python -m eval.draws --draw heading_phase_deg=0,7.5,15,22.5`, the
+# 24 sequences), target RMSE median / mean: GT priors 0.530 / 0.612 m with 1, 0.506 / 0.602 with
+# 0.5 (the draws' medians 0.361-0.638 -> 0.479-0.549 m), 0.724 / 0.769 with 2 at phase 0 alone;
+# learned priors 0.689 / 0.825 -> 0.588 / 0.819 m (README)
+DEPTH_WEIGHT = 0.5
 # the fit's cells are this many template voxels wide (the template thinned to match). Per-frame
 # centre RMSE on GT depth (--evaluate --depth gt, default / convoy / urban): 1 -> 0.37 / 0.11 /
 # 0.29 m, 1.5 -> 0.47 / 0.13 / 0.28 m, 2 -> 0.48 / 0.18 / 0.37 m. `bfm slam` on default (GT
@@ -527,7 +535,15 @@ class _Scene:
         return Z
 
 
-def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters: int, tol_m: float = 0.02) -> BodyFit:
+def _fit_at(
+    scene: _Scene,
+    tpl: BodyTemplate,
+    c0: np.ndarray,
+    yaw: float,
+    iters: int,
+    tol_m: float = 0.02,
+    depth_weight: float = DEPTH_WEIGHT,
+) -> BodyFit:
     K, R_wc = scene.K, scene.T[:3, :3]
     Rz = rot_z(yaw)
     Q = tpl.points @ Rz.T
@@ -585,7 +601,8 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
             rd = (scene.Dm - Z)[both]
             w = _huber_w(rd - median1d(rd), 0.5)
             dz = float((w * rd).sum() / w.sum())
-        cost = nsil / scene.nM + (float(np.sqrt(np.mean(rd**2))) if len(rd) else 1.0) / max(tpl.radius_m, 1.0)
+        depth_cost = (float(np.sqrt(np.mean(rd**2))) if len(rd) else 1.0) / max(tpl.radius_m, 1.0)
+        cost = nsil / scene.nM + depth_weight * depth_cost
         # one Gauss-Newton step on the groups' means: the silhouette moves the body across the view
         # (camera x, y), the depth along it (camera z)
         step = R_wc @ np.array([dxy[0], dxy[1], dz])
@@ -605,10 +622,12 @@ def _fit_at(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, yaw: float, iters:
     return BodyFit(c, float(yaw), float(cost), done, touched)
 
 
-def _screen(scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, search: HeadingSearch) -> None:
+def _screen(
+    scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, search: HeadingSearch, depth_weight: float = DEPTH_WEIGHT
+) -> None:
     """Screen this view's share of the search's headings from c0 and add their costs to it."""
     idx = search.take()
-    screened = [_fit_at(scene, tpl, c0, search.yaws[i], SCREEN_ITERATIONS) for i in idx]
+    screened = [_fit_at(scene, tpl, c0, search.yaws[i], SCREEN_ITERATIONS, depth_weight=depth_weight) for i in idx]
     search.add(idx, np.array([f.cost for f in screened]))
 
 
@@ -673,6 +692,7 @@ def fit_body(
     slewing: bool = False,
     research: HeadingSearch | None = None,
     scenes: dict | None = None,
+    depth_weight: float = DEPTH_WEIGHT,
 ) -> BodyFit | None:
     """The centre of the class's body that best explains the mask and its depth, starting at c0
     (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells or
@@ -687,6 +707,7 @@ def fit_body(
     settled heading checked again on larger views). ``scenes``: a dict the caller keeps for one
     view (this mask, depth and pose): the fit's grid of that view is built once and reused by the
     view's other fits (the same results, less work)."""
+    dw = depth_weight
     if slewing:
         tpl = tpl.fanned()
     key = (tpl.radius_m, tpl.voxel_m)
@@ -699,8 +720,8 @@ def fit_body(
     if not scene.ok or not len(tpl.points):
         return None
     if search is not None:
-        _screen(scene, tpl, c0, search)
-        fit = _fit_at(scene, tpl, c0, search.best, iters)
+        _screen(scene, tpl, c0, search, dw)
+        fit = _fit_at(scene, tpl, c0, search.best, iters, depth_weight=dw)
         front = slew_direction(tpl, fit, mask, depth, K, T_w_c) if slewing and SLEW_VOTE else None
         if front is not None:
             search.add_front(*front)
@@ -708,17 +729,17 @@ def fit_body(
             if abs(np.angle(np.exp(1j * (yaw - fit.yaw)))) > 1e-6:  # turned round: about the pivot
                 arm = np.array([tpl.slew.pivot_x, 0.0, 0.0])
                 c = fit.centre + rot_z(fit.yaw) @ arm - rot_z(yaw) @ arm
-                fit = _fit_at(scene, tpl, c, yaw, iters)
+                fit = _fit_at(scene, tpl, c, yaw, iters, depth_weight=dw)
         return fit if fit.touched else None
     if len(yaws) == 1:
-        fit = _fit_at(scene, tpl, c0, yaws[0], iters)
+        fit = _fit_at(scene, tpl, c0, yaws[0], iters, depth_weight=dw)
         if research is not None:
-            _screen(scene, tpl, c0, research)
+            _screen(scene, tpl, c0, research, dw)
         return fit if fit.touched else None
     # a few iterations per heading pick one; that fit then runs to the end
-    screened = [_fit_at(scene, tpl, c0, yaw, SCREEN_ITERATIONS) for yaw in yaws]
+    screened = [_fit_at(scene, tpl, c0, yaw, SCREEN_ITERATIONS, depth_weight=dw) for yaw in yaws]
     best = screened[int(np.argmin([f.cost for f in screened]))]
-    fit = _fit_at(scene, tpl, best.centre, best.yaw, max(iters - SCREEN_ITERATIONS, 1))
+    fit = _fit_at(scene, tpl, best.centre, best.yaw, max(iters - SCREEN_ITERATIONS, 1), depth_weight=dw)
     fit.iterations += best.iterations
     return fit if fit.touched else None
 

@@ -32,6 +32,7 @@ import threading
 import time
 from collections import defaultdict, deque
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -43,6 +44,7 @@ from perception.slam.backend import WindowFrame, WindowSmoother
 from perception.slam.bodies import (
     CELL_VOXELS,
     DEFAULT_TEMPLATES,
+    DEPTH_WEIGHT,
     SLEWING_CLASSES,
     HeadingSearch,
     fit_body,
@@ -387,6 +389,7 @@ class SlamConfig:
     # the offset-corrected centroid; "" = the centroid alone
     body_templates: str = str(DEFAULT_TEMPLATES)
     body_yaws: int = 12  # headings screened while a target's heading is unknown
+    body_depth_weight: float = DEPTH_WEIGHT  # the depth term's weight in a body fit's cost (bodies.DEPTH_WEIGHT)
     # where that circle of headings starts (deg; the first is this, the next 360 / body_yaws on).
     # The grid's phase is arbitrary, but a parked target's discrete choice can fall either way
     # with it: `python -m eval.draws --draw heading_phase_deg=0,7.5,15,22.5` judges a change over
@@ -562,6 +565,7 @@ class SlamConfig:
             "tank_front_cos",
             "research_growth",
             "research_growth_tank",
+            "body_depth_weight",
             "rebase_var",
             "rotation_depth_m",
         ):
@@ -1432,6 +1436,7 @@ class DynamicSLAM:
         if tpl is None:
             return None
         search = research = None
+        fit_view = partial(fit_body, depth_weight=self.cfg.body_depth_weight)
         px = int(mask.sum())
         # a mask cut by the image border screens no second heading search: its costs are of part
         # of a body, and one scored on a parked truck's last, cut frames (urban seed 12, 370 -> 84
@@ -1472,7 +1477,7 @@ class DynamicSLAM:
         if track.filter is not None and track.hits >= self.cfg.min_hits:
             start = track.filter.predict(self._t_s)[1][:3]
         scenes = {}  # this view's fit grids, shared by its fits below
-        fit = fit_body(
+        fit = fit_view(
             tpl,
             mask,
             depth,
@@ -1499,7 +1504,7 @@ class DynamicSLAM:
                 # this view's centre with the new heading; if that explains the view better than the
                 # old heading's fit, the filter forgets the old heading's centres (_objects)
                 slewing = static and track.heading is not None
-                turned = fit_body(
+                turned = fit_view(
                     tpl, mask, depth, self.K, self.X[-1], start, (track.yaw,), slewing=slewing, scenes=scenes
                 )
                 if turned is not None and turned.cost < fit.cost:
@@ -1512,13 +1517,13 @@ class DynamicSLAM:
             and track.heading is not None
             and track.class_id not in SLEWING_CLASSES
         ):
-            alt = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (track.yaw + np.pi,), scenes=scenes)
+            alt = fit_view(tpl, mask, depth, self.K, self.X[-1], fit.centre, (track.yaw + np.pi,), scenes=scenes)
             ref = None
             ray = fit.centre - self.X[-1][:3, 3]
             if self.cfg.flip_reflect and alt is not None and np.linalg.norm(ray) >= self.cfg.reflect_min_range_m:
                 # the heading mirrored in the plane across this view's ray (reflect_margin)
                 mirrored = 2 * np.arctan2(ray[1], ray[0]) + np.pi - track.yaw
-                ref = fit_body(tpl, mask, depth, self.K, self.X[-1], fit.centre, (mirrored,), scenes=scenes)
+                ref = fit_view(tpl, mask, depth, self.K, self.X[-1], fit.centre, (mirrored,), scenes=scenes)
             if alt is not None:
                 n = self.cfg.flip_views
                 row = (fit.cost, alt.cost, ref.cost if ref is not None else np.inf)
@@ -1554,7 +1559,7 @@ class DynamicSLAM:
                 if fv @ ahead < -self.cfg.tank_front_cos * np.linalg.norm(fv):  # the gun points behind
                     track.yaw = float((track.yaw + np.pi) % (2 * np.pi))
                     self.flips += 1
-                    turned = fit_body(
+                    turned = fit_view(
                         tpl, mask, depth, self.K, self.X[-1], fit.centre, (track.yaw,), slewing=True, scenes=scenes
                     )
                     fit = turned if turned is not None else fit  # this view's centre with the turned hull

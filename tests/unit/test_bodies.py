@@ -569,3 +569,24 @@ def test_the_heading_grids_phase_is_a_config_field():
     np.testing.assert_allclose(np.degrees(turned.yaws), np.arange(15, 375, 30) % 360, atol=1e-9)
     with pytest.raises(ValueError, match="heading_phase_deg must be a finite angle"):
         SlamConfig(heading_phase_deg=float("inf")).resolved()
+
+
+def test_the_depth_weight_scales_only_the_cost_and_not_the_fit():
+    """body_depth_weight (bodies.DEPTH_WEIGHT) weighs the depth residual in a fit's cost against
+    the silhouette's: the cost is silhouette + weight x depth term, and where the fit goes does
+    not change with it."""
+    from perception.slam.bodies import DEPTH_WEIGHT
+    from perception.slam.system import SlamConfig
+
+    mask, depth, T = _view(CENTRE, 0.6)
+    depth = depth + 0.4 * (np.arange(W)[None, :] % 2)  # a depth residual the body cannot explain
+    fits = {
+        w: fit_body(_template(), mask, depth, K, T, START, (0.6,), iters=20, depth_weight=w) for w in (0.0, 1.0, 2.0)
+    }
+    np.testing.assert_array_equal(fits[0.0].centre, fits[2.0].centre)
+    sil = fits[0.0].cost
+    assert fits[1.0].cost > sil
+    assert fits[2.0].cost == pytest.approx(sil + 2 * (fits[1.0].cost - sil), rel=1e-12)
+    assert SlamConfig().body_depth_weight == DEPTH_WEIGHT
+    with pytest.raises(ValueError, match="body_depth_weight must be >= 0"):
+        SlamConfig(body_depth_weight=-1.0).resolved()
