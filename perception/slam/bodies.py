@@ -78,8 +78,8 @@ SCREEN_ITERATIONS = 6  # per heading hypothesis (with 3 the parked launcher of d
 # choice and the half-turn, mirror and rebase checks, not where a fit goes). Session 31, over four
 # phases of the heading grid (`python -m eval.draws --draw heading_phase_deg=0,7.5,15,22.5`, the
 # 24 sequences), target RMSE median / mean: GT priors 0.530 / 0.612 m with 1, 0.506 / 0.602 with
-# 0.5 (the draws' medians 0.361-0.638 -> 0.479-0.549 m), 0.724 / 0.769 with 2 at phase 0 alone;
-# learned priors 0.689 / 0.825 -> 0.588 / 0.819 m (README)
+# 0.5 (the draws' medians 0.361-0.638 -> 0.479-0.549 m), 0.537 / 0.622 with 0.25, 0.724 / 0.769
+# with 2 at phase 0 alone; learned priors 0.689 / 0.825 -> 0.588 / 0.819 m (README)
 DEPTH_WEIGHT = 0.5
 # the fit's cells are this many template voxels wide (the template thinned to match). Per-frame
 # centre RMSE on GT depth (--evaluate --depth gt, default / convoy / urban): 1 -> 0.37 / 0.11 /
