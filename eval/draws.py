@@ -7,12 +7,13 @@ a change by more than one draw.
 A parked target's heading is one discrete choice of a search over a circle of headings, and
 which way it falls moves that target's whole track by metres: the same code gave the GT 24's
 median target RMSE anywhere in 0.36-0.64 m under changes that should not matter, among them the
-phase of that circle (README, sessions 30-31). ``--draw KEY=V1,V2,...`` runs the sweep once per value of one SlamConfig field (with the
-``--set`` settings) into --out/KEY=V/ (a sweep folder; a sequence already evaluated there is not
-run again), and prints and writes to --out/draws.json each draw's figures, their mean and range
-over the draws, and per sequence the median and range of its target RMSE (the chaotic ones
-stand out). ``heading_phase_deg`` (where the circle of headings starts) is the natural draw;
-the stereo range (``stereo_disparities=96,80,64``) is another. ``--jobs 2`` runs two draws at once.
+phase of that circle (README, sessions 30-31). ``--draw KEY=V1,V2,...`` runs the sweep once per
+value of one SlamConfig field (with the ``--set`` settings) into --out/KEY=V/ (a sweep folder;
+a sequence already evaluated there is not run again), and prints and writes to --out/draws.json
+each draw's figures, their mean and range over the draws, and per sequence the median and range
+of its target RMSE (the chaotic ones stand out). ``heading_phase_deg`` (where the circle of
+headings starts) is the natural draw; the stereo range (``stereo_disparities=96,80,64``) is
+another. ``--jobs 2`` runs two draws at once.
 """
 
 from __future__ import annotations
