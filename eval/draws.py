@@ -47,19 +47,20 @@ def parse_draw(text: str) -> tuple[str, list[str]]:
 def figures(res: dict) -> dict:
     """One sweep's headline figures (eval.sweep's result)."""
     rows = res["sequences"]
-
-    def med(key, scale=1.0):
-        v = [r[key] for r in rows if r[key] is not None]
-        return float(np.median(v)) * scale if v else None
-
+    idf1 = [r["idf1"] for r in rows if r["idf1"] is not None]
+    ate = res["median_ate_rmse_m"]
     return {
         "median_target_rmse_m": res["median_target_rmse_m"],
         "mean_target_rmse_m": res["mean_target_rmse_m"],
-        "median_idf1": med("idf1"),
-        "median_ate_mm": med("ate_rmse_m", 1000.0),
+        "median_idf1": float(np.median(idf1)) if idf1 else None,
+        "median_ate_mm": ate * 1000.0 if ate is not None else None,
         "mean_ate_mm": float(np.mean([r["ate_rmse_m"] for r in rows])) * 1000.0 if rows else None,
         "scenarios": {k: sc["median_target_rmse_m"] for k, sc in res["scenarios"].items()},
     }
+
+
+def _span(vals: list[float]) -> dict | None:
+    return {"mean": float(np.mean(vals)), "min": float(min(vals)), "max": float(max(vals))} if vals else None
 
 
 def summarise_draws(draws: dict[str, dict]) -> dict:
@@ -67,16 +68,12 @@ def summarise_draws(draws: dict[str, dict]) -> dict:
     median and range of its target RMSE."""
     figs = {v: figures(r) for v, r in draws.items()}
     keys = [k for k in next(iter(figs.values())) if k != "scenarios"]
-    over = {}
-    for k in keys:
-        vals = [f[k] for f in figs.values() if f[k] is not None]
-        over[k] = {"mean": float(np.mean(vals)), "min": float(min(vals)), "max": float(max(vals))} if vals else None
+    over = {k: _span([f[k] for f in figs.values() if f[k] is not None]) for k in keys}
     scen = {}
     for name in next(iter(figs.values()))["scenarios"]:
-        vals = [f["scenarios"].get(name) for f in figs.values()]
-        vals = [x for x in vals if x is not None]
-        if vals:
-            scen[name] = {"mean": float(np.mean(vals)), "min": float(min(vals)), "max": float(max(vals))}
+        span = _span([x for f in figs.values() if (x := f["scenarios"].get(name)) is not None])
+        if span is not None:
+            scen[name] = span
     per_seq: dict[str, list[float]] = {}
     for r in draws.values():
         for row in r["sequences"]:

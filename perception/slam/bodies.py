@@ -707,7 +707,6 @@ def fit_body(
     settled heading checked again on larger views). ``scenes``: a dict the caller keeps for one
     view (this mask, depth and pose): the fit's grid of that view is built once and reused by the
     view's other fits (the same results, less work)."""
-    dw = depth_weight
     if slewing:
         tpl = tpl.fanned()
     key = (tpl.radius_m, tpl.voxel_m)
@@ -720,8 +719,8 @@ def fit_body(
     if not scene.ok or not len(tpl.points):
         return None
     if search is not None:
-        _screen(scene, tpl, c0, search, dw)
-        fit = _fit_at(scene, tpl, c0, search.best, iters, depth_weight=dw)
+        _screen(scene, tpl, c0, search, depth_weight)
+        fit = _fit_at(scene, tpl, c0, search.best, iters, depth_weight=depth_weight)
         front = slew_direction(tpl, fit, mask, depth, K, T_w_c) if slewing and SLEW_VOTE else None
         if front is not None:
             search.add_front(*front)
@@ -729,17 +728,17 @@ def fit_body(
             if abs(np.angle(np.exp(1j * (yaw - fit.yaw)))) > 1e-6:  # turned round: about the pivot
                 arm = np.array([tpl.slew.pivot_x, 0.0, 0.0])
                 c = fit.centre + rot_z(fit.yaw) @ arm - rot_z(yaw) @ arm
-                fit = _fit_at(scene, tpl, c, yaw, iters, depth_weight=dw)
+                fit = _fit_at(scene, tpl, c, yaw, iters, depth_weight=depth_weight)
         return fit if fit.touched else None
     if len(yaws) == 1:
-        fit = _fit_at(scene, tpl, c0, yaws[0], iters, depth_weight=dw)
+        fit = _fit_at(scene, tpl, c0, yaws[0], iters, depth_weight=depth_weight)
         if research is not None:
-            _screen(scene, tpl, c0, research, dw)
+            _screen(scene, tpl, c0, research, depth_weight)
         return fit if fit.touched else None
     # a few iterations per heading pick one; that fit then runs to the end
-    screened = [_fit_at(scene, tpl, c0, yaw, SCREEN_ITERATIONS, depth_weight=dw) for yaw in yaws]
+    screened = [_fit_at(scene, tpl, c0, yaw, SCREEN_ITERATIONS, depth_weight=depth_weight) for yaw in yaws]
     best = screened[int(np.argmin([f.cost for f in screened]))]
-    fit = _fit_at(scene, tpl, best.centre, best.yaw, max(iters - SCREEN_ITERATIONS, 1), depth_weight=dw)
+    fit = _fit_at(scene, tpl, best.centre, best.yaw, max(iters - SCREEN_ITERATIONS, 1), depth_weight=depth_weight)
     fit.iterations += best.iterations
     return fit if fit.touched else None
 

@@ -389,12 +389,12 @@ class SlamConfig:
     # the offset-corrected centroid; "" = the centroid alone
     body_templates: str = str(DEFAULT_TEMPLATES)
     body_yaws: int = 12  # headings screened while a target's heading is unknown
-    body_depth_weight: float = DEPTH_WEIGHT  # the depth term's weight in a body fit's cost (bodies.DEPTH_WEIGHT)
     # where that circle of headings starts (deg; the first is this, the next 360 / body_yaws on).
     # The grid's phase is arbitrary, but a parked target's discrete choice can fall either way
     # with it: `python -m eval.draws --draw heading_phase_deg=0,7.5,15,22.5` judges a change over
     # several phases (README, session 31)
     heading_phase_deg: float = 0.0
+    body_depth_weight: float = DEPTH_WEIGHT  # the depth term's weight in a body fit's cost (bodies.DEPTH_WEIGHT)
     # a mask cut by the image border whose body fit fails: its centroid still measures the target
     # (True), or the track takes nothing from it and keeps its vote (False). A target entering the
     # view shows a sliver whose centroid is metres off (convoy seed 14: a truck's first 48 px at
