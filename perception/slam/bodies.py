@@ -440,10 +440,25 @@ def _nearest(on: np.ndarray, at: np.ndarray | None = None) -> tuple[np.ndarray, 
 _K3 = np.ones((3, 3), np.uint8)
 
 
-class _Scene:
-    """The mask and depth around one target, on a grid of cells about a voxel wide."""
+def _inverse_depth_plane(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """The depths z (m) at image points (x, y) replaced by their least-squares plane in inverse
+    depth (disparity), the model of a target's refined stereo (perception.stereo.refine); z as it
+    is where there are too few points for a plane."""
+    if len(z) < 6:
+        return z
+    A = np.column_stack([np.ones(len(z)), x - x.mean(), y - y.mean()]).astype(float)
+    w = np.linalg.lstsq(A, 1.0 / z, rcond=None)[0]
+    p = A @ w
+    return np.where(p > 1e-6, 1.0 / np.maximum(p, 1e-6), z)
 
-    def __init__(self, mask, depth, K, T_w_c, radius_m: float, voxel_m: float):
+
+class _Scene:
+    """The mask and depth around one target, on a grid of cells about a voxel wide. ``planar``:
+    the depth inside the mask is one disparity plane (the refined object stereo), so a body's
+    surface is compared with it through the surface's own plane over the same cells."""
+
+    def __init__(self, mask, depth, K, T_w_c, radius_m: float, voxel_m: float, planar: bool = False):
+        self.planar = planar
         ys, xs = _nonzero(mask, depth)
         self.ok = len(xs) >= 10
         if not self.ok:
@@ -596,12 +611,15 @@ def _fit_at(
             # mask that took in something else would drag it
             w = _huber_w(rn, max(2 * m_per_cell, 0.2)) * (rn < OUTLIER_M)
             dxy = (w[:, None] * r).sum(0) / max(w.sum(), 1e-9)
-        dz, rd = 0.0, np.zeros(0)
+        dz, rd, rc = 0.0, np.zeros(0), np.zeros(0)
         if both.any():
             rd = (scene.Dm - Z)[both]
             w = _huber_w(rd - median1d(rd), 0.5)
             dz = float((w * rd).sum() / w.sum())
-        depth_cost = (float(np.sqrt(np.mean(rd**2))) if len(rd) else 1.0) / max(tpl.radius_m, 1.0)
+            rc = rd
+            if scene.planar:  # the measured depth is one plane over the mask: so is what the cost compares it with
+                rc = scene.Dm[both] - _inverse_depth_plane(scene.cx[both], scene.cy[both], Z[both])
+        depth_cost = (float(np.sqrt(np.mean(rc**2))) if len(rc) else 1.0) / max(tpl.radius_m, 1.0)
         cost = nsil / scene.nM + depth_weight * depth_cost
         # one Gauss-Newton step on the groups' means: the silhouette moves the body across the view
         # (camera x, y), the depth along it (camera z)
@@ -693,6 +711,7 @@ def fit_body(
     research: HeadingSearch | None = None,
     scenes: dict | None = None,
     depth_weight: float = DEPTH_WEIGHT,
+    planar: bool = False,
 ) -> BodyFit | None:
     """The centre of the class's body that best explains the mask and its depth, starting at c0
     (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells or
@@ -706,13 +725,15 @@ def fit_body(
     search screened in the same view, from the same start, while the fit keeps that heading (a
     settled heading checked again on larger views). ``scenes``: a dict the caller keeps for one
     view (this mask, depth and pose): the fit's grid of that view is built once and reused by the
-    view's other fits (the same results, less work)."""
+    view's other fits (the same results, less work). ``planar``: the mask's depth is one disparity
+    plane (the refined object stereo), and the cost compares it with the body surface's own plane
+    (``_inverse_depth_plane``; SlamConfig.body_plane_depth)."""
     if slewing:
         tpl = tpl.fanned()
-    key = (tpl.radius_m, tpl.voxel_m)
+    key = (tpl.radius_m, tpl.voxel_m, planar)
     scene = scenes.get(key) if scenes is not None else None
     if scene is None:
-        scene = _Scene(mask, depth, K, T_w_c, tpl.radius_m, tpl.voxel_m * CELL_VOXELS)
+        scene = _Scene(mask, depth, K, T_w_c, tpl.radius_m, tpl.voxel_m * CELL_VOXELS, planar)
         if scenes is not None:
             scenes[key] = scene
     tpl = tpl.coarse(CELL_VOXELS)
@@ -771,12 +792,15 @@ def evaluate_fits(
     frame_step: int = 3,
     min_pixels: int = 50,
     yaw_hypotheses: int = 12,
+    plane_depth: bool = False,
 ) -> dict:
     """Per-frame centre error (m) on ground-truth masks of the centroid model (shapes.py) and of the
     body fit started from it, without filtering. depth: stereo (SGM + mask planes, as SLAM) | gt |
     plane (each mask's least-squares disparity plane of the ground-truth depth: what the object
     stereo could give at best); heading: gt (true yaw) | none (``yaw_hypotheses`` headings searched
-    over frames, as SLAM does for a parked target)."""
+    over frames, as SLAM does for a parked target); plane_depth: a mask whose depth is one plane
+    (stereo's refined masks, plane) is compared through the body's plane, as SLAM does
+    (SlamConfig.body_plane_depth)."""
     from perception.slam.objects import centroid
     from perception.slam.shapes import _stereo_depth, corrected_centre
     from perception.stereo.sgm import SGMStereo
@@ -797,8 +821,9 @@ def evaluate_fits(
                 continue
             inst = seq.instance(f)
             masks = {int(obj["instance_id"][k]): inst == int(obj["instance_id"][k]) for k in rows}
+            planes = set(masks) if depth == "plane" else set()  # the masks whose depth is one plane
             if depth == "stereo":
-                d = _stereo_depth(seq, f, masks, sgm)
+                d, planes = _stereo_depth(seq, f, masks, sgm)
             else:
                 d = seq.depth_m(f)
                 if depth == "plane":
@@ -820,14 +845,16 @@ def evaluate_fits(
                 tpl = templates.get(c_id)
                 if tpl is not None:
                     parked = not bool(obj["moving"][k])  # a parked tank's turret slews
+                    view = (tpl, masks[iid], d, seq.meta.K, T[f], c)
+                    how = {"slewing": parked, "planar": plane_depth and iid in planes}
                     if heading == "gt":
-                        fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (yaw,), slewing=parked)
+                        fit = fit_body(*view, (yaw,), **how)
                     else:  # as SLAM does for a parked target: screened over frames, then kept
                         hs = searches.setdefault(iid, HeadingSearch(yaw_hypotheses))
                         if hs.done:
-                            fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (hs.best,), slewing=parked)
+                            fit = fit_body(*view, (hs.best,), **how)
                         else:
-                            fit = fit_body(tpl, masks[iid], d, seq.meta.K, T[f], c, (), search=hs, slewing=parked)
+                            fit = fit_body(*view, (), search=hs, **how)
                     if fit is not None:
                         e1 = float(np.linalg.norm(fit.centre - P))
                 per.setdefault(c_id, []).append((e0, e1))
@@ -860,6 +887,12 @@ def main(argv: list[str] | None = None) -> int:
         "--depth", choices=("stereo", "gt", "plane"), default="stereo", help="with --evaluate (plane: GT-depth planes)"
     )
     p.add_argument("--heading", choices=("gt", "none"), default="gt", help="with --evaluate")
+    p.add_argument(
+        "--plane-depth",
+        action="store_true",
+        help="with --evaluate: a fit's cost compares a mask's depth plane with the body's plane "
+        "(SlamConfig.body_plane_depth)",
+    )
     a = p.parse_args(argv)
     if a.evaluate:
         from perception.slam.shapes import load_offsets
@@ -868,7 +901,9 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(a.templates).exists():
             p.error(f"--templates {a.templates}: no such file (learn one with --data DIR --out PATH)")
         tpls = load_templates(a.templates)
-        r = evaluate_fits([Path(x) for x in a.evaluate], tpls, load_offsets(), a.depth, a.heading)
+        r = evaluate_fits(
+            [Path(x) for x in a.evaluate], tpls, load_offsets(), a.depth, a.heading, plane_depth=a.plane_depth
+        )
         print(
             f"{r['views']} views ({a.depth} depth, heading {a.heading}): centre RMSE centroid model "
             f"{r['centroid_rmse_m']:.2f} m -> body fit {r['body_rmse_m']:.2f} m (median {r['centroid_median_m']:.2f} "

@@ -120,12 +120,14 @@ def train_sequences(data: str | Path, limit: int = 0) -> list[Path]:
     return seqs[:limit] if limit else seqs
 
 
-def _stereo_depth(seq, f: int, masks: dict, sgm) -> np.ndarray:
+def _stereo_depth(seq, f: int, masks: dict, sgm) -> tuple[np.ndarray, set[int]]:
+    """SGM's depth of frame f with the masks' refined disparity planes, as SLAM has it, and the
+    ids of the masks refined (the others keep SGM's per-pixel depth)."""
     from perception.stereo.refine import refine_mask_depth
 
     left, right = seq.rgb(f, 0), seq.rgb(f, 1)
     depth = sgm(left, right)
-    return refine_mask_depth(depth, left, right, masks, seq.meta.K[0, 0] * seq.meta.baseline_m)[0]
+    return refine_mask_depth(depth, left, right, masks, seq.meta.K[0, 0] * seq.meta.baseline_m)
 
 
 def _samples(seq_dirs: list[Path], frame_step: int, min_pixels: int, depth: str, progress: bool):
@@ -154,7 +156,7 @@ def _samples(seq_dirs: list[Path], frame_step: int, min_pixels: int, depth: str,
                 continue
             inst = seq.instance(f)
             masks = {int(obj["instance_id"][k]): inst == int(obj["instance_id"][k]) for k in rows}
-            d = seq.depth_m(f) if depth == "gt" else _stereo_depth(seq, f, masks, sgm)
+            d = seq.depth_m(f) if depth == "gt" else _stereo_depth(seq, f, masks, sgm)[0]
             for k in rows:
                 iid = int(obj["instance_id"][k])
                 c = centroid(masks[iid], d, seq.meta.K, T[f], cls[iid])

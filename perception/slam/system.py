@@ -395,6 +395,15 @@ class SlamConfig:
     # several phases (README, session 31)
     heading_phase_deg: float = 0.0
     body_depth_weight: float = DEPTH_WEIGHT  # the depth term's weight in a body fit's cost (bodies.DEPTH_WEIGHT)
+    # a refined mask's depth is one disparity plane (object_stereo): with this, a body fit's cost
+    # compares it with the plane of the body's own surface over the same cells, not with the
+    # surface (bodies._inverse_depth_plane); where the fit goes does not change. Against a plane a
+    # body turned face-on fits better than the true one seen corner-on, and the heading search
+    # leans to the flat view (tests/unit/test_bodies.py). Session 32, over the four phases
+    # (`python -m eval.draws ... --set body_plane_depth=true`), GT priors, target RMSE median /
+    # mean 0.506 / 0.602 m without, 0.509 / 0.611 with, 0.522 / 0.603 with body_depth_weight 1:
+    # convoy's parked tanks right more often, default's wrong more often (README), so off
+    body_plane_depth: bool = False
     # a mask cut by the image border whose body fit fails: its centroid still measures the target
     # (True), or the track takes nothing from it and keeps its vote (False). A target entering the
     # view shows a sliver whose centroid is metres off (convoy seed 14: a truck's first 48 px at
@@ -1362,7 +1371,9 @@ class DynamicSLAM:
             cov = None
             tb = self._tic()
             R_co = oracle_R.get(tag)
-            fit = self._body(track, masks[tag], depth, c, vel, bool(tests) and not any(tests[-3:]), R_co)
+            # a refined mask's depth is one disparity plane (an oracle's true depth is not)
+            planar = cfg.body_plane_depth and tag in self._refined and getattr(pri, "target_depth_m", None) is None
+            fit = self._body(track, masks[tag], depth, c, vel, bool(tests) and not any(tests[-3:]), R_co, planar)
             self._body_ms += 1000 * (time.perf_counter() - tb)
             if fit is not None:
                 c = fit
@@ -1422,6 +1433,7 @@ class DynamicSLAM:
         vel: np.ndarray | None,
         static: bool = False,
         oracle_R_cam_obj: np.ndarray | None = None,
+        planar: bool = False,
     ):
         """The centre of the track's class body fitted to its mask (bodies.py), or None (no
         template, too small a mask, or a fit that wandered off). The heading: a moving target's
@@ -1436,7 +1448,7 @@ class DynamicSLAM:
         if tpl is None:
             return None
         search = research = None
-        fit_view = partial(fit_body, depth_weight=self.cfg.body_depth_weight)
+        fit_view = partial(fit_body, depth_weight=self.cfg.body_depth_weight, planar=planar)
         px = int(mask.sum())
         # a mask cut by the image border screens no second heading search: its costs are of part
         # of a body, and one scored on a parked truck's last, cut frames (urban seed 12, 370 -> 84

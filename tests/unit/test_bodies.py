@@ -590,3 +590,51 @@ def test_the_depth_weight_scales_only_the_cost_and_not_the_fit():
     assert SlamConfig().body_depth_weight == DEPTH_WEIGHT
     with pytest.raises(ValueError, match="body_depth_weight must be >= 0"):
         SlamConfig(body_depth_weight=-1.0).resolved()
+
+
+def _disparity_plane(mask, depth):
+    """``depth`` with the mask's pixels on their least-squares plane in inverse depth: what the
+    refined object stereo (perception.stereo.refine) measures of a target."""
+    ys, xs = np.nonzero(mask)
+    A = np.column_stack([np.ones(len(xs)), xs, ys]).astype(float)
+    w = np.linalg.lstsq(A, 1.0 / depth[ys, xs], rcond=None)[0]
+    out = depth.copy()
+    out[ys, xs] = 1.0 / (A @ w)
+    return out
+
+
+def test_the_inverse_depth_plane_keeps_a_plane_and_fits_one_to_a_wedge():
+    from perception.slam.bodies import _inverse_depth_plane
+
+    y, x = (v.ravel().astype(float) for v in np.mgrid[0:8, 0:9])
+    z = 1.0 / (0.05 + 0.002 * x - 0.001 * y)
+    np.testing.assert_allclose(_inverse_depth_plane(x, y, z), z, rtol=1e-9)
+    wedge = 1.0 / (0.05 + 0.004 * np.abs(x - 4))  # a corner seen edge-on: two faces
+    flat = _inverse_depth_plane(x, y, wedge)
+    np.testing.assert_allclose(np.ptp(1.0 / flat), 0.0, atol=1e-12)  # symmetric about x = 4: level
+    np.testing.assert_allclose(np.mean(1.0 / flat), np.mean(1.0 / wedge), rtol=1e-12)
+    np.testing.assert_array_equal(_inverse_depth_plane(x[:5], y[:5], z[:5]), z[:5])  # too few for a plane
+
+
+@pytest.mark.parametrize("yaw", [0.6, 2.2])
+def test_a_depth_plane_is_compared_with_the_bodys_own_plane(yaw):
+    """Against a mask's disparity plane, a box seen corner-on fits worse than one turned to show a
+    flat face, since a face is a plane: compared with the surface itself the best of headings
+    screened every 15 deg leans 11-21 deg toward the face-on view; compared through the
+    surface's own plane (``planar``, SlamConfig.body_plane_depth, off by default) it is the
+    nearest one. Only the cost changes, not where a fit goes."""
+    from perception.slam.system import SlamConfig
+
+    mask, depth, T = _view(CENTRE, yaw)
+    flat = _disparity_plane(mask, depth)
+    yaws = np.radians(np.arange(0, 180, 15))
+
+    def best(planar):
+        costs = [fit_body(_template(), mask, flat, K, T, START, (y,), iters=20, planar=planar).cost for y in yaws]
+        return abs(np.angle(np.exp(2j * (yaws[int(np.argmin(costs))] - yaw)))) / 2
+
+    assert best(True) <= np.radians(7.5) < np.radians(10) < best(False)
+    a, b = (fit_body(_template(), mask, flat, K, T, START, (yaw,), iters=20, planar=p) for p in (False, True))
+    np.testing.assert_array_equal(a.centre, b.centre)
+    assert a.cost != b.cost
+    assert not SlamConfig().body_plane_depth
