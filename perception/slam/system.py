@@ -116,7 +116,9 @@ BODY_SIGMA_M = 1.0
 # BODY_FLOOR_M, where it is below the distance-only model. Target RMSE, GT priors, over the 16
 # sequences of the evaluation set (the scenarios' own seeds and 10-12), median per scenario,
 # distance-only -> this: default 0.74 -> 0.70 m, urban 0.87 -> 0.83, convoy 0.58 -> 0.56,
-# air-threat 2.78 -> 2.71 (better on 14 of the 16; a throwaway script's config overrides)
+# air-threat 2.78 -> 2.71 (better on 14 of the 16; a throwaway script's config overrides). The
+# filter takes this disparity noise times SlamConfig.body_disparity_scale (0.5 since session 32),
+# the gate as it is
 BODY_DISPARITY_PX_SQRT_N = 1.0
 BODY_DISPARITY_FLOOR_PX = 0.025
 BODY_FLOOR_M = 0.2
@@ -129,7 +131,13 @@ def cut_by_border(mask: np.ndarray) -> bool:
 
 
 def body_covariance(
-    ray: np.ndarray, fx: float, baseline_m: float, dsig: float, n_px: int | None = None, exact_depth: bool = False
+    ray: np.ndarray,
+    fx: float,
+    baseline_m: float,
+    dsig: float,
+    n_px: int | None = None,
+    exact_depth: bool = False,
+    scale: float = 1.0,
 ) -> np.ndarray:
     """World covariance of a body-fit centre seen along ``ray`` (camera to centre, world): the
     centroid's noise along the ray (position_sigma_m: stereo depth), or less for a mask of
@@ -139,14 +147,17 @@ def body_covariance(
     across it, BODY_SIGMA_M; with the stereo's noise claimed instead, the oracle's filters had
     averaged its exact measurements as if they were stereo's, and the oracle overstated what
     perfect target depth leaves (air-threat, GT priors, target RMSE medians of the six
-    sequences' halves 0.66 / 0.57 -> 0.37 / 0.51 m)."""
+    sequences' halves 0.66 / 0.57 -> 0.37 / 0.51 m). ``scale``: the mask-size model's disparity
+    noise times this (SlamConfig.body_disparity_scale)."""
     if exact_depth:
         return BODY_SIGMA_M**2 * np.eye(3)
     d = float(np.linalg.norm(ray))
     u = ray / max(d, 1e-9)
     along = position_sigma_m(d, fx, baseline_m, dsig)
     if n_px is not None and n_px > 0:
-        ds = max(BODY_DISPARITY_PX_SQRT_N / np.sqrt(n_px), BODY_DISPARITY_FLOOR_PX, dsig if dsig > 0.1 else 0.0)
+        ds = max(
+            scale * max(BODY_DISPARITY_PX_SQRT_N / np.sqrt(n_px), BODY_DISPARITY_FLOOR_PX), dsig if dsig > 0.1 else 0.0
+        )
         along = min(along, BODY_FLOOR_M + d * d * ds / (fx * max(baseline_m, 1e-6)))
     return BODY_SIGMA_M**2 * np.eye(3) + (along**2 - BODY_SIGMA_M**2) * np.outer(u, u)
 
@@ -404,6 +415,17 @@ class SlamConfig:
     # mean 0.506 / 0.602 m without, 0.509 / 0.611 with, 0.522 / 0.603 with body_depth_weight 1:
     # convoy's parked tanks right more often, default's wrong more often (README), so off
     body_plane_depth: bool = False
+    # the along-ray noise a body-fit centre claims in its track's filter: the mask-size model's
+    # disparity noise (BODY_DISPARITY_PX_SQRT_N / sqrt(pixels), BODY_DISPARITY_FLOOR_PX) times this.
+    # The gate (target_gate) keeps the noise at 1. Session 32, GT priors, the fits' errors along
+    # the ray were 0.4-0.6 of what they claimed for moving targets (0.37 against 1.02 m RMS at 0-60
+    # m, 1.15 against 3.37 at 60-100 m; a throwaway script over 9 sequences, frames 15 on); over the
+    # four phases (`python -m eval.draws ... --set body_disparity_scale=1`), target RMSE median /
+    # mean 0.506 / 0.602 m with 1, 0.436 / 0.600 with 0.5 (every draw's median under 0.46 m; moving
+    # targets' along-ray RMSE 0.33 -> 0.31 m later in a track, 0.81 -> 0.77 m in its first 10
+    # rows); learned priors 0.588 / 0.819 -> 0.587 / 0.769 m. With the gate on the tightened noise
+    # too (a throwaway patch): 0.437 / 0.604 m, and 222 measurements gated against 109 (README)
+    body_disparity_scale: float = 0.5
     # a mask cut by the image border whose body fit fails: its centroid still measures the target
     # (True), or the track takes nothing from it and keeps its vote (False). A target entering the
     # view shows a sliver whose centroid is metres off (convoy seed 14: a truck's first 48 px at
@@ -595,6 +617,7 @@ class SlamConfig:
             "target_accel_sigma_air",
             "target_speed_sigma_air",
             "unrefined_disparity_sigma_px",
+            "body_disparity_scale",
             "flip_max_cost",
             "gyro_bias_rot_scale",
         ):
@@ -1368,7 +1391,7 @@ class DynamicSLAM:
             dist = float(np.linalg.norm(c - self.X[-1][:3, 3]))
             dsig = 0.08 if tag in self._refined else cfg.unrefined_disparity_sigma_px
             sigma = position_sigma_m(dist, self.K[0, 0], self.meta.baseline_m, disparity_sigma_px=dsig)
-            cov = None
+            cov = gate_cov = None
             tb = self._tic()
             R_co = oracle_R.get(tag)
             # a refined mask's depth is one disparity plane (an oracle's true depth is not)
@@ -1379,7 +1402,12 @@ class DynamicSLAM:
                 c = fit
                 ray = c - self.X[-1][:3, 3]
                 exact = getattr(pri, "target_depth_m", None) is not None  # an oracle's true depth (OraclePriors)
-                cov = body_covariance(ray, self.K[0, 0], self.meta.baseline_m, dsig, n_px, exact_depth=exact)
+                cov = body_covariance(
+                    ray, self.K[0, 0], self.meta.baseline_m, dsig, n_px, exact, cfg.body_disparity_scale
+                )
+                # the gate keeps the noise as it was tuned with (scale 1): a parked target's fits
+                # move by metres when its heading turns, and its track must take them
+                gate_cov = body_covariance(ray, self.K[0, 0], self.meta.baseline_m, dsig, n_px, exact)
             elif not cfg.cut_centroids and cut_by_border(masks[tag]):
                 continue
             if track.rebased and track.filter is not None:  # (set only with rebase_var > 0)
@@ -1389,7 +1417,7 @@ class DynamicSLAM:
             confirmed = track.hits >= cfg.min_hits
             if cfg.target_gate > 0 and track.filter is not None and (confirmed or cfg.young_restart):
                 _, xp, Pp = track.filter.predict(t_s)
-                S = Pp[:3, :3] + (np.eye(3) * sigma**2 if cov is None else cov)
+                S = Pp[:3, :3] + (np.eye(3) * sigma**2 if gate_cov is None else gate_cov)
                 y = c - xp[:3]
                 if float(y @ np.linalg.solve(S, y)) > cfg.target_gate:
                     if confirmed:

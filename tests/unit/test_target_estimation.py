@@ -355,6 +355,13 @@ def test_body_covariance_is_loose_along_the_ray_and_tight_across():
         body_covariance(far, 381.0, 0.4, 0.08, n_px=300, exact_depth=True), BODY_SIGMA_M**2 * np.eye(3)
     )
     assert u @ body_covariance(far, 381.0, 0.4, 0.08, n_px=300) @ u > 25 * BODY_SIGMA_M**2
+    # scaled (SlamConfig.body_disparity_scale): the mask-size model's disparity noise, and only it
+    half = u @ body_covariance(ray, 381.0, 0.4, 0.08, n_px=900, scale=0.5) @ u
+    np.testing.assert_allclose(np.sqrt(half), 0.2 + 2500 * (0.5 / 30) / (381.0 * 0.4), rtol=1e-9)
+    half_floor = u @ body_covariance(ray, 381.0, 0.4, 0.08, n_px=10000, scale=0.5) @ u
+    np.testing.assert_allclose(np.sqrt(half_floor), 0.2 + 2500 * 0.0125 / (381.0 * 0.4), rtol=1e-9)
+    np.testing.assert_allclose(u @ body_covariance(ray, 381.0, 0.4, 0.5, n_px=10000, scale=0.5) @ u, looser)
+    np.testing.assert_allclose(across @ body_covariance(ray, 381.0, 0.4, 0.08, 900, scale=0.5) @ across, 1.0)
 
 
 def test_a_confirmed_track_refuses_a_measurement_its_filter_cannot_explain():
@@ -380,6 +387,37 @@ def test_a_confirmed_track_refuses_a_measurement_its_filter_cannot_explain():
             assert tr.hits == 10
         else:
             assert tr.hits == 11 and tr.filter.position[2] > 30.0
+
+
+def test_the_gate_keeps_the_noise_it_was_tuned_with(monkeypatch):
+    """body_disparity_scale tightens a body fit's along-ray noise in its track's filter, not in
+    the gate: a confirmed track 60 m away whose fit moved 6.5 m along the ray (a parked target's
+    heading turned) takes it with the scale 0.5 as with 1, though the tightened noise alone would
+    refuse it, and the tighter filter moves farther toward it."""
+    from perception.slam.system import body_covariance
+
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    P = np.array([0.0, 0.0, 66.5])
+    monkeypatch.setattr(DynamicSLAM, "_body", lambda self, *a, **k: P.copy())  # the fit's centre
+    moved = {}
+    for scale in (1.0, 0.5):
+        cfg = SlamConfig(imu="off", class_offsets="", body_templates="", body_disparity_scale=scale)
+        slam = DynamicSLAM(meta, cfg)
+        slam.X, slam.t_ns = [np.eye(4), np.eye(4)], [0, 100_000_000]
+        tr = _lost_track(slam, 1, 8, [0.0, 0.0, 60.0], [0.0, 0.0, 0.0], last_frame=0, t=0.0)
+        tr.hits = 10
+        mask = _mask_at(K, P)
+        tr.last_mask = mask
+        slam._masks, slam._refined = {5: mask}, {5}
+        pri = SimpleNamespace(detections=[{"id": 5, "class_id": 8}])
+        slam._objects(1, pri, np.where(mask, 5, 0), np.where(mask, P[2], 0.0).astype(np.float32), None)
+        assert slam.gated == 0 and tr.hits == 11
+        moved[scale] = tr.filter.position[2] - 60.0
+    assert 0 < moved[1.0] < moved[0.5] < 6.5
+    S = np.eye(3) * 0.5**2 + body_covariance(P, 400.0, 0.4, 0.08, int(mask.sum()), scale=0.5)
+    y = np.array([0.0, 0.0, 6.5])
+    assert y @ np.linalg.solve(S, y) > SlamConfig().target_gate
 
 
 def test_a_young_track_its_filter_cannot_explain_starts_again_without_its_first_rows():
