@@ -411,9 +411,10 @@ class SlamConfig:
     # surface (bodies._inverse_depth_plane); where the fit goes does not change. Against a plane a
     # body turned face-on fits better than the true one seen corner-on, and the heading search
     # leans to the flat view (tests/unit/test_bodies.py). Session 32, over the four phases
-    # (`python -m eval.draws ... --set body_plane_depth=true`), GT priors, target RMSE median /
-    # mean 0.506 / 0.602 m without, 0.509 / 0.611 with, 0.522 / 0.603 with body_depth_weight 1:
-    # convoy's parked tanks right more often, default's wrong more often (README), so off
+    # (`python -m eval.draws ... --set body_plane_depth=true body_disparity_scale=1`, before the
+    # scale was 0.5), GT priors, target RMSE median / mean 0.506 / 0.602 m without, 0.509 / 0.611
+    # with, 0.522 / 0.603 with body_depth_weight 1 too: convoy's parked tanks right more often,
+    # default's wrong more often (README), so off
     body_plane_depth: bool = False
     # the along-ray noise a body-fit centre claims in its track's filter: the mask-size model's
     # disparity noise (BODY_DISPARITY_PX_SQRT_N / sqrt(pixels), BODY_DISPARITY_FLOOR_PX) times this.
@@ -1394,14 +1395,13 @@ class DynamicSLAM:
             cov = gate_cov = None
             tb = self._tic()
             R_co = oracle_R.get(tag)
-            # a refined mask's depth is one disparity plane (an oracle's true depth is not)
-            planar = cfg.body_plane_depth and tag in self._refined and getattr(pri, "target_depth_m", None) is None
+            exact = getattr(pri, "target_depth_m", None) is not None  # an oracle's true depth (OraclePriors)
+            planar = cfg.body_plane_depth and tag in self._refined and not exact  # the depth is one plane
             fit = self._body(track, masks[tag], depth, c, vel, bool(tests) and not any(tests[-3:]), R_co, planar)
             self._body_ms += 1000 * (time.perf_counter() - tb)
             if fit is not None:
                 c = fit
                 ray = c - self.X[-1][:3, 3]
-                exact = getattr(pri, "target_depth_m", None) is not None  # an oracle's true depth (OraclePriors)
                 cov = body_covariance(
                     ray, self.K[0, 0], self.meta.baseline_m, dsig, n_px, exact, cfg.body_disparity_scale
                 )

@@ -592,17 +592,6 @@ def test_the_depth_weight_scales_only_the_cost_and_not_the_fit():
         SlamConfig(body_depth_weight=-1.0).resolved()
 
 
-def _disparity_plane(mask, depth):
-    """``depth`` with the mask's pixels on their least-squares plane in inverse depth: what the
-    refined object stereo (perception.stereo.refine) measures of a target."""
-    ys, xs = np.nonzero(mask)
-    A = np.column_stack([np.ones(len(xs)), xs, ys]).astype(float)
-    w = np.linalg.lstsq(A, 1.0 / depth[ys, xs], rcond=None)[0]
-    out = depth.copy()
-    out[ys, xs] = 1.0 / (A @ w)
-    return out
-
-
 def test_the_inverse_depth_plane_keeps_a_plane_and_fits_one_to_a_wedge():
     from perception.slam.bodies import _inverse_depth_plane
 
@@ -623,10 +612,11 @@ def test_a_depth_plane_is_compared_with_the_bodys_own_plane(yaw):
     screened every 15 deg leans 11-21 deg toward the face-on view; compared through the
     surface's own plane (``planar``, SlamConfig.body_plane_depth, off by default) it is the
     nearest one. Only the cost changes, not where a fit goes."""
+    from perception.slam.bodies import _plane_depth
     from perception.slam.system import SlamConfig
 
     mask, depth, T = _view(CENTRE, yaw)
-    flat = _disparity_plane(mask, depth)
+    flat = _plane_depth(depth, {0: mask}, 1.0)  # what the refined object stereo measures: one disparity plane
     yaws = np.radians(np.arange(0, 180, 15))
 
     def best(planar):
