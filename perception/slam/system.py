@@ -424,8 +424,9 @@ class SlamConfig:
     # four phases (`python -m eval.draws ... --set body_disparity_scale=1`), target RMSE median /
     # mean 0.506 / 0.602 m with 1, 0.436 / 0.600 with 0.5 (every draw's median under 0.46 m; moving
     # targets' along-ray RMSE 0.33 -> 0.31 m later in a track, 0.81 -> 0.77 m in its first 10
-    # rows); learned priors 0.588 / 0.819 -> 0.587 / 0.769 m. With the gate on the tightened noise
-    # too (a throwaway patch): 0.437 / 0.604 m, and 222 measurements gated against 109 (README)
+    # rows); learned priors 0.588 / 0.819 -> 0.587 / 0.769 m. Scale 0.35: 0.493 / 0.627 m, 0.7:
+    # 0.446 / 0.592 m. With the gate on the tightened noise too (a throwaway patch): 0.437 / 0.604
+    # m, and 222 measurements gated against 109 (README)
     body_disparity_scale: float = 0.5
     # a mask cut by the image border whose body fit fails: its centroid still measures the target
     # (True), or the track takes nothing from it and keeps its vote (False). A target entering the
