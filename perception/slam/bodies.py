@@ -770,16 +770,13 @@ def heading_yaws(n: int) -> tuple[float, ...]:
     return tuple(2 * np.pi * i / n for i in range(n))
 
 
-def _plane_depth(depth: np.ndarray, masks: dict[int, np.ndarray], fx_baseline: float) -> np.ndarray:
-    """``depth`` with each mask's pixels on the mask's least-squares disparity plane."""
+def _plane_depth(depth: np.ndarray, masks: dict[int, np.ndarray]) -> np.ndarray:
+    """``depth`` with each mask's pixels on the mask's least-squares disparity plane
+    (``_inverse_depth_plane``; a mask with too few depths for one keeps them)."""
     out = depth.copy()
     for m in masks.values():
         ys, xs = np.nonzero(m & (depth > 0))
-        if len(xs) < 3:
-            continue
-        A = np.column_stack([xs, ys, np.ones(len(xs))]).astype(float)
-        theta = np.linalg.lstsq(A, fx_baseline / depth[ys, xs], rcond=None)[0]
-        out[ys, xs] = fx_baseline / np.maximum(A @ theta, 1e-6)
+        out[ys, xs] = _inverse_depth_plane(xs.astype(float), ys.astype(float), depth[ys, xs].astype(float))
     return out
 
 
@@ -827,7 +824,7 @@ def evaluate_fits(
             else:
                 d = seq.depth_m(f)
                 if depth == "plane":
-                    d = _plane_depth(d, masks, seq.meta.K[0, 0] * seq.meta.baseline_m)
+                    d = _plane_depth(d, masks)
             cam = T[f][:3, 3]
             for k in rows:
                 iid = int(obj["instance_id"][k])

@@ -616,7 +616,7 @@ def test_a_depth_plane_is_compared_with_the_bodys_own_plane(yaw):
     from perception.slam.system import SlamConfig
 
     mask, depth, T = _view(CENTRE, yaw)
-    flat = _plane_depth(depth, {0: mask}, 1.0)  # what the refined object stereo measures: one disparity plane
+    flat = _plane_depth(depth, {0: mask})  # what the refined object stereo measures: one disparity plane
     yaws = np.radians(np.arange(0, 180, 15))
 
     def best(planar):
