@@ -21,7 +21,9 @@ only its cab. This module places the class's whole body instead:
   (behind an occluder, outside the image) constrain nothing, so a target cut by the image border
   or a ruin is placed by what is visible. Damped Gauss-Newton steps on the groups' robust means.
   Without a known heading (a parked target) ``HeadingSearch`` screens headings over frames,
-  12 around the circle and then 5 around the best, and keeps the best.
+  12 around the circle and then 5 around the best, and keeps the best. Far off, where the
+  stereo errs by metres along the ray, a heading may be judged by its outline alone instead
+  (``shape_cost``: the body tried along the ray for the best fit of its silhouette).
 - **Slewing parts** (``SLEWING_CLASSES``: the tank): a parked tank's turret slews, so its gun may
   point anywhere round the turret's pivot, while the template learned it mostly ahead. For a
   target tested static, the gun's overhang is swung round the pivot into a disc of the envelope
@@ -88,6 +90,10 @@ DEPTH_WEIGHT = 0.5
 # SLAM above 10 frames/s
 CELL_VOXELS = 1.5
 PAD_M = 2.5  # the fit's grid leaves room for a start this far off (beyond it: unknown)
+# shape_cost: the places along the ray it tries, this far either side of the fit's centre, this
+# far apart (m)
+SHAPE_REACH_M = 6.0
+SHAPE_STEP_M = 0.5
 #: classes whose top part slews about the vertical over the body: a tank's turret and gun. What
 #: the template's swept voxels hold beyond the body's length (the gun, at rest ahead) is swung
 #: round the pivot into a disc of the envelope, and the part's direction in each frame
@@ -640,13 +646,42 @@ def _fit_at(
     return BodyFit(c, float(yaw), float(cost), done, touched)
 
 
+def shape_cost(scene: _Scene, tpl: BodyTemplate, fit: BodyFit, reach_m: float = SHAPE_REACH_M) -> float:
+    """The silhouette's mismatched cells per mask cell (mask cells the body does not cover, the
+    swept envelope left out, and body cells where the camera sees past it) of ``fit``'s heading, at the best of the places along the view's ray
+    within ``reach_m`` of the fit's centre (SHAPE_STEP_M apart): what the outline alone says of a
+    heading, whatever the stereo says of the range. Far away the stereo errs by metres along the
+    ray, the fit puts each heading's body where its depth says, and a body too near or too far
+    for the mask draws too large or too small an outline, which another heading's may match
+    better (``fit_body(..., shape=True)``)."""
+    Rz = rot_z(fit.yaw)
+    R_wc, t_wc = scene.T[:3, :3], scene.T[:3, 3]
+    Qc = (tpl.points @ Rz.T) @ R_wc
+    Qc = Qc[np.argsort(-Qc[:, 2], kind="stable")]
+    ray = fit.centre - t_wc
+    u = ray / max(float(np.linalg.norm(ray)), 1e-9)
+    best = np.inf
+    for dz in np.arange(-reach_m, reach_m + 1e-9, SHAPE_STEP_M):
+        Z = scene.render_cam(Qc + (fit.centre + dz * u - t_wc) @ R_wc, far_first=True)
+        C = np.isfinite(Z)
+        bad = int((scene.M & ~C).sum() + (C & scene.carvable & (scene.Db > Z + CARVE_MARGIN_M)).sum())
+        best = min(best, bad / scene.nM)
+    return best
+
+
 def _screen(
-    scene: _Scene, tpl: BodyTemplate, c0: np.ndarray, search: HeadingSearch, depth_weight: float = DEPTH_WEIGHT
+    scene: _Scene,
+    tpl: BodyTemplate,
+    c0: np.ndarray,
+    search: HeadingSearch,
+    depth_weight: float = DEPTH_WEIGHT,
+    shape: bool = False,
 ) -> None:
-    """Screen this view's share of the search's headings from c0 and add their costs to it."""
+    """Screen this view's share of the search's headings from c0 and add their costs to it
+    (``shape``: their ``shape_cost``)."""
     idx = search.take()
     screened = [_fit_at(scene, tpl, c0, search.yaws[i], SCREEN_ITERATIONS, depth_weight=depth_weight) for i in idx]
-    search.add(idx, np.array([f.cost for f in screened]))
+    search.add(idx, np.array([shape_cost(scene, tpl, f) if shape else f.cost for f in screened]))
 
 
 def slew_direction(
@@ -712,6 +747,7 @@ def fit_body(
     scenes: dict | None = None,
     depth_weight: float = DEPTH_WEIGHT,
     planar: bool = False,
+    shape: bool = False,
 ) -> BodyFit | None:
     """The centre of the class's body that best explains the mask and its depth, starting at c0
     (world) for each heading in ``yaws`` (world, rad); None when the mask has too few cells or
@@ -727,7 +763,9 @@ def fit_body(
     view (this mask, depth and pose): the fit's grid of that view is built once and reused by the
     view's other fits (the same results, less work). ``planar``: the mask's depth is one disparity
     plane (the refined object stereo), and the cost compares it with the body surface's own plane
-    (``_inverse_depth_plane``; SlamConfig.body_plane_depth)."""
+    (``_inverse_depth_plane``; SlamConfig.body_plane_depth). ``shape``: the headings are judged by
+    their outline alone (``shape_cost``): the search's screenings add it, and the fit returned
+    carries it as its cost (SlamConfig.heading_shape_range_m); where the fit goes does not change."""
     if slewing:
         tpl = tpl.fanned()
     key = (tpl.radius_m, tpl.voxel_m, planar)
@@ -739,8 +777,16 @@ def fit_body(
     tpl = tpl.coarse(CELL_VOXELS)
     if not scene.ok or not len(tpl.points):
         return None
+    fit = _fit_body(scene, tpl, mask, depth, K, T_w_c, c0, yaws, iters, search, slewing, research, depth_weight, shape)
+    if fit is not None and shape:
+        fit.cost = shape_cost(scene, tpl, fit)
+    return fit
+
+
+def _fit_body(scene, tpl, mask, depth, K, T_w_c, c0, yaws, iters, search, slewing, research, depth_weight, shape):
+    """fit_body's fit on its view's grid (``scene``) and coarse template."""
     if search is not None:
-        _screen(scene, tpl, c0, search, depth_weight)
+        _screen(scene, tpl, c0, search, depth_weight, shape)
         fit = _fit_at(scene, tpl, c0, search.best, iters, depth_weight=depth_weight)
         front = slew_direction(tpl, fit, mask, depth, K, T_w_c) if slewing and SLEW_VOTE else None
         if front is not None:
@@ -754,11 +800,12 @@ def fit_body(
     if len(yaws) == 1:
         fit = _fit_at(scene, tpl, c0, yaws[0], iters, depth_weight=depth_weight)
         if research is not None:
-            _screen(scene, tpl, c0, research, depth_weight)
+            _screen(scene, tpl, c0, research, depth_weight, shape)
         return fit if fit.touched else None
     # a few iterations per heading pick one; that fit then runs to the end
     screened = [_fit_at(scene, tpl, c0, yaw, SCREEN_ITERATIONS, depth_weight=depth_weight) for yaw in yaws]
-    best = screened[int(np.argmin([f.cost for f in screened]))]
+    costs = [shape_cost(scene, tpl, f) if shape else f.cost for f in screened]
+    best = screened[int(np.argmin(costs))]
     fit = _fit_at(scene, tpl, best.centre, best.yaw, max(iters - SCREEN_ITERATIONS, 1), depth_weight=depth_weight)
     fit.iterations += best.iterations
     return fit if fit.touched else None

@@ -416,6 +416,23 @@ class SlamConfig:
     # with, 0.522 / 0.603 with body_depth_weight 1 too: convoy's parked tanks right more often,
     # default's wrong more often (README), so off
     body_plane_depth: bool = False
+    # from this far away (m, the fit's start from the camera; 0 = never) a target's headings are
+    # judged by their outline alone (bodies.shape_cost: the body tried along the ray for the best
+    # fit of its outline): the heading search's screenings, and the half-turn, mirror and rebase
+    # checks. Far off, the stereo errs by metres along the ray, and each heading's body sits where
+    # its depth says; too near or too far for the mask, the true one's outline fits worse than a
+    # wrong one's. Only for a parked aircraft (a hovering helicopter, whose outline no ground or
+    # cover cuts). Session 33: air-threat's six hovering helicopters on true poses (GT masks, stereo,
+    # 36 headings, every 4th frame; a throwaway script), the best heading of the costs pooled over
+    # the frames lay within 10 deg of the truth on seeds 10, 11, 12, 14 by outline, on 10, 12, 14
+    # by the fit's cost (seed 11: 52 deg off); both were half a turn off on seed 2 and mirrored on
+    # seed 13. Over the four phases (`python -m eval.draws ... --set heading_shape_range_m=0` for
+    # the old), target RMSE median / mean: GT priors 0.436 / 0.600 -> 0.434 / 0.581 m (every draw's
+    # mean lower; default seed 14 at 22.5 deg 1.80 -> 0.88, default seed 0 0.31-0.40 -> 0.19-0.32,
+    # air-threat seed 11 at 15 deg 1.10 -> 0.81 m; default seed 10 at 0 deg 0.31 -> 0.36 m), learned
+    # priors 0.587 / 0.769 -> 0.587 / 0.767 m. For every class but the tank (ground targets too):
+    # 0.495 / 0.608 m (urban's and default's parked trucks and launchers worse). 0 = off
+    heading_shape_range_m: float = 50.0
     # the along-ray noise a body-fit centre claims in its track's filter: the mask-size model's
     # disparity noise (BODY_DISPARITY_PX_SQRT_N / sqrt(pixels), BODY_DISPARITY_FLOOR_PX) times this.
     # The gate (target_gate) keeps the noise at 1. Session 32, GT priors, the fits' errors along
@@ -599,6 +616,7 @@ class SlamConfig:
             "research_growth",
             "research_growth_tank",
             "body_depth_weight",
+            "heading_shape_range_m",
             "rebase_var",
             "rotation_depth_m",
         ):
@@ -1477,7 +1495,6 @@ class DynamicSLAM:
         if tpl is None:
             return None
         search = research = None
-        fit_view = partial(fit_body, depth_weight=self.cfg.body_depth_weight, planar=planar)
         px = int(mask.sum())
         # a mask cut by the image border screens no second heading search: its costs are of part
         # of a body, and one scored on a parked truck's last, cut frames (urban seed 12, 370 -> 84
@@ -1517,6 +1534,15 @@ class DynamicSLAM:
         start = c
         if track.filter is not None and track.hits >= self.cfg.min_hits:
             start = track.filter.predict(self._t_s)[1][:3]
+        far = self.cfg.heading_shape_range_m
+        shape = (
+            far > 0
+            and static
+            and track.heading is not None
+            and track.class_id in fmt.AIRCRAFT_CLASSES
+            and np.linalg.norm(start - self.X[-1][:3, 3]) >= far
+        )
+        fit_view = partial(fit_body, depth_weight=self.cfg.body_depth_weight, planar=planar, shape=shape)
         scenes = {}  # this view's fit grids, shared by its fits below
         fit = fit_view(
             tpl,

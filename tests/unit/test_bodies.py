@@ -628,3 +628,61 @@ def test_a_depth_plane_is_compared_with_the_bodys_own_plane(yaw):
     np.testing.assert_array_equal(a.centre, b.centre)
     assert a.cost != b.cost
     assert not SlamConfig().body_plane_depth
+
+
+FAR = np.array([70.0, 1.5, 1.0])  # a box 70 m away, where the stereo errs by metres along the ray
+
+
+def _far_view(yaw, bias_m):
+    """The box at FAR seen from _camera(), its depth inside the mask ``bias_m`` too deep."""
+    T = _camera()
+    depth, which = _boxes_depth(T, [(FAR, yaw, HALF)])
+    mask = which == 0
+    return mask, np.where(mask, depth + bias_m, depth), T
+
+
+def test_the_shape_cost_judges_the_outline_wherever_the_depth_puts_the_body():
+    """The fit puts a body where the mask's depth says; 4 m too deep, its outline is drawn too
+    small for the mask and its cost grows. ``shape_cost`` tries the body along the ray for the
+    best fit of its outline: the same for the true heading with either depth, and lower than for
+    a heading 23 deg off. ``fit_body(..., shape=True)`` changes only the cost, not the fit."""
+    from perception.slam.bodies import shape_cost
+
+    yaw = 1.2
+    start = FAR + np.array([0.8, -0.6, 0.3])
+    costs = {}
+    for bias in (0.0, 4.0):
+        mask, depth, T = _far_view(yaw, bias)
+        plain = fit_body(_template(), mask, depth, K, T, start, (yaw,), iters=20)
+        judged = fit_body(_template(), mask, depth, K, T, start, (yaw,), iters=20, shape=True)
+        np.testing.assert_array_equal(plain.centre, judged.centre)
+        assert abs(plain.centre[0] - FAR[0] - bias) < 0.5  # where the depth says
+        wrong = fit_body(_template(), mask, depth, K, T, start, (yaw - 0.4,), iters=20, shape=True)
+        assert judged.cost < wrong.cost - 0.05
+        costs[bias] = plain.cost, judged.cost
+    assert costs[4.0][0] > costs[0.0][0] + 0.05
+    assert costs[4.0][1] == pytest.approx(costs[0.0][1], abs=0.02)
+    assert shape_cost.__defaults__[0] >= 4.0  # the reach covers the bias
+
+
+@pytest.mark.parametrize("class_id, far, judged", [(4, 50.0, True), (4, 80.0, False), (8, 50.0, False)])
+def test_a_far_parked_aircrafts_headings_are_judged_by_their_outline(class_id, far, judged):
+    """SlamConfig.heading_shape_range_m: a parked aircraft (a hovering helicopter) at least this far
+    away has its heading checks (the half turn, the mirror) compare outline costs (shape_cost);
+    a nearer one, or a ground target, the fit's own. The first view's costs against those with the
+    option off (0)."""
+    yaw = 1.2
+    mask, depth, T = _far_view(yaw, 4.0)
+
+    def first_row(far_m):
+        slam, tr = _parked_track(class_id, _template(), yaw, flip_views=4, research_growth=0, heading_shape_range_m=far_m)
+        slam.X = [T]
+        centroid = FAR + np.array([4.5, -0.6, 0.3])  # the mask's points are 4 m too deep
+        assert slam._body(tr, mask, depth, centroid, None, static=True) is not None
+        return tr.flip[-1]
+
+    on, off = first_row(far), first_row(0.0)
+    if judged:
+        assert on[0] < off[0] - 0.05
+    else:
+        assert on == off
