@@ -648,9 +648,10 @@ def _fit_at(
 
 def shape_cost(scene: _Scene, tpl: BodyTemplate, fit: BodyFit, reach_m: float = SHAPE_REACH_M) -> float:
     """The silhouette's mismatched cells per mask cell (mask cells the body does not cover, the
-    swept envelope left out, and body cells where the camera sees past it) of ``fit``'s heading, at the best of the places along the view's ray
-    within ``reach_m`` of the fit's centre (SHAPE_STEP_M apart): what the outline alone says of a
-    heading, whatever the stereo says of the range. Far away the stereo errs by metres along the
+    swept envelope left out, and body cells where the camera sees past it) of ``fit``'s heading,
+    at the best of the places along the view's ray within ``reach_m`` of the fit's centre
+    (SHAPE_STEP_M apart): what the outline alone says of a heading, whatever the stereo says of
+    the range. Far away the stereo errs by metres along the
     ray, the fit puts each heading's body where its depth says, and a body too near or too far
     for the mask draws too large or too small an outline, which another heading's may match
     better (``fit_body(..., shape=True)``)."""

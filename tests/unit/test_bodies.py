@@ -675,7 +675,8 @@ def test_a_far_parked_aircrafts_headings_are_judged_by_their_outline(class_id, f
     mask, depth, T = _far_view(yaw, 4.0)
 
     def first_row(far_m):
-        slam, tr = _parked_track(class_id, _template(), yaw, flip_views=4, research_growth=0, heading_shape_range_m=far_m)
+        cfg = dict(flip_views=4, research_growth=0, heading_shape_range_m=far_m)
+        slam, tr = _parked_track(class_id, _template(), yaw, **cfg)
         slam.X = [T]
         centroid = FAR + np.array([4.5, -0.6, 0.3])  # the mask's points are 4 m too deep
         assert slam._body(tr, mask, depth, centroid, None, static=True) is not None
