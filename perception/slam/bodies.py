@@ -651,10 +651,9 @@ def shape_cost(scene: _Scene, tpl: BodyTemplate, fit: BodyFit, reach_m: float = 
     swept envelope left out, and body cells where the camera sees past it) of ``fit``'s heading,
     at the best of the places along the view's ray within ``reach_m`` of the fit's centre
     (SHAPE_STEP_M apart): what the outline alone says of a heading, whatever the stereo says of
-    the range. Far away the stereo errs by metres along the
-    ray, the fit puts each heading's body where its depth says, and a body too near or too far
-    for the mask draws too large or too small an outline, which another heading's may match
-    better (``fit_body(..., shape=True)``)."""
+    the range. Far away the stereo errs by metres along the ray, the fit puts each heading's body
+    where its depth says, and a body too near or too far for the mask draws too large or too small
+    an outline, which another heading's may match better (``fit_body(..., shape=True)``)."""
     Rz = rot_z(fit.yaw)
     R_wc, t_wc = scene.T[:3, :3], scene.T[:3, 3]
     Qc = (tpl.points @ Rz.T) @ R_wc

@@ -646,7 +646,7 @@ def test_the_shape_cost_judges_the_outline_wherever_the_depth_puts_the_body():
     small for the mask and its cost grows. ``shape_cost`` tries the body along the ray for the
     best fit of its outline: the same for the true heading with either depth, and lower than for
     a heading 23 deg off. ``fit_body(..., shape=True)`` changes only the cost, not the fit."""
-    from perception.slam.bodies import shape_cost
+    from perception.slam.bodies import SHAPE_REACH_M
 
     yaw = 1.2
     start = FAR + np.array([0.8, -0.6, 0.3])
@@ -662,7 +662,7 @@ def test_the_shape_cost_judges_the_outline_wherever_the_depth_puts_the_body():
         costs[bias] = plain.cost, judged.cost
     assert costs[4.0][0] > costs[0.0][0] + 0.05
     assert costs[4.0][1] == pytest.approx(costs[0.0][1], abs=0.02)
-    assert shape_cost.__defaults__[0] >= 4.0  # the reach covers the bias
+    assert SHAPE_REACH_M >= 4.0  # the places it tries cover the bias
 
 
 @pytest.mark.parametrize("class_id, far, judged", [(4, 50.0, True), (4, 80.0, False), (8, 50.0, False)])
