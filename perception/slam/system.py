@@ -10,8 +10,8 @@ Targets: the scene-flow moving test (eq. 7), persistent tracks (mask overlap und
 then re-identification by the filters' predictions), class by vote, world position (depth from
 the object stereo of perception/stereo/refine.py, the centre from the class's body fitted to the
 mask, perception/slam/bodies.py) and velocity; a track is reported once confirmed by 5
-measurements, refuses measurements its filter cannot explain, and the map's states are smoothed
-over a fixed lag.
+measurements, none more than 0.5 s after the last, refuses measurements its filter cannot
+explain, and the map's states are smoothed over a fixed lag.
 
 Modes: ``full`` (masks, flow, IMU, targets) and ``static`` (the static-world baseline in the
 spirit of ORB-SLAM2 stereo: descriptor matching only, no masks, no flow, no IMU, no targets).
@@ -366,6 +366,17 @@ class SlamConfig:
     # -> 0.920, the dropped rows now misses); learned priors, the 16, 0.700 / 0.772 -> 0.649 /
     # 0.742 m (default seed 12 0.979 -> 0.526)
     young_restart: bool = True
+    # a track not yet confirmed that takes a measurement more than this long (s) after its last
+    # starts again from it, its earlier rows dropped: min_hits measurements spread thin over the
+    # sequence (a fragment of a mask now and then, re-identified by its filter's prediction) do not
+    # confirm a track. 0 = off. Session 33, learned priors, convoy seed 13: a track of five
+    # fragments near the convoy's trucks, labelled tank (frames 16, 17, 30, 32, 40), was matched to
+    # a truck 12.1 m off, 736 of the run's 838 m^2. Over the four phases (`python -m eval.draws ...
+    # --priors learned-s18 --set young_max_gap_s=0` for the old), target RMSE median / mean 0.587 /
+    # 0.767 -> 0.587 / 0.731 m (convoy seed 13 1.99 / 2.17 / 2.16 -> 0.70 / 1.10 / 1.08 m at 0 /
+    # 15 / 22.5 deg; no other sequence moved by more than 0.02 m; IDF1 0.804 -> 0.803); GT priors
+    # unchanged (0.434 / 0.581 m, every sequence's RMSE the same)
+    young_max_gap_s: float = 0.5
     # a mask of fewer pixels gives its track no position measurement (its class vote still
     # counts): at 640x480 that is under ~6x6 px, a target 150 m away, where the mask's disparity
     # (1-1.5 px) cannot be fitted and SGM's errs by tens of metres; the learned detector, which runs
@@ -600,6 +611,7 @@ class SlamConfig:
             "target_lag",
             "reid_frames",
             "min_hits",
+            "young_max_gap_s",
             "flow_heading_hits",
             "target_gate",
             "min_target_px",
@@ -1434,6 +1446,18 @@ class DynamicSLAM:
                 self.rebased += 1
             track.rebased = False
             confirmed = track.hits >= cfg.min_hits
+            stale = (
+                cfg.young_max_gap_s > 0
+                and not confirmed
+                and track.filter is not None
+                and t_s - track.filter.t > cfg.young_max_gap_s + 1e-6
+            )
+            if stale:  # a young track's measurements must come close together to confirm it
+                self.rows.drop(track.young_rows)
+                if self.smoother is not None:
+                    self.smoother.hist.pop(track.id, None)
+                track.filter, track.hits, track.young_rows = None, 0, []
+                self.restarted += 1
             if cfg.target_gate > 0 and track.filter is not None and (confirmed or cfg.young_restart):
                 _, xp, Pp = track.filter.predict(t_s)
                 S = Pp[:3, :3] + (np.eye(3) * sigma**2 if gate_cov is None else gate_cov)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from perception.slam.objects import CVFilter, LagSmoother, Track, flow_velocity
 from perception.slam.system import DynamicSLAM, SlamConfig
@@ -447,6 +448,37 @@ def test_a_young_track_its_filter_cannot_explain_starts_again_without_its_first_
             assert rows[0][6] > 44.0  # the filter starts at the new place, not between the two
         else:
             assert slam.restarted == 0 and tr.hits == 3 and [r[0] for r in rows] == [0, 1, 2]
+
+
+@pytest.mark.parametrize("gap, max_gap_s, restarted", [(4, 0.3, True), (3, 0.3, False), (4, 0.0, False)])
+def test_a_young_tracks_measurements_must_come_close_together(gap, max_gap_s, restarted):
+    """A track measured at frames 0 and 1 and then only ``gap`` frames later (10 Hz) starts again
+    there, its two rows never reported, when that is longer than young_max_gap_s: five
+    measurements spread thin over a sequence (a fragment of a mask now and then) do not confirm a
+    track. Within the gap, or with the rule off (0), it goes on."""
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", young_max_gap_s=max_gap_s)
+    slam = DynamicSLAM(meta, cfg)
+    P = np.array([0.0, 0.0, 30.0])
+    mask = _mask_at(K, P)
+    depth = np.where(mask, P[2], 0.0).astype(np.float32)
+    pri = SimpleNamespace(detections=[{"id": 5, "class_id": 8}])
+    none = SimpleNamespace(detections=[])
+    slam.X, slam.t_ns = [], []
+    for k in range(2 + gap):
+        slam.X.append(np.eye(4))
+        slam.t_ns.append(k * 100_000_000)
+        seen = k in (0, 1, 1 + gap)  # unseen in between (hidden)
+        slam._masks, slam._refined = ({5: mask}, {5}) if seen else ({}, set())
+        inst = np.where(mask, 5, 0) if seen else np.zeros(mask.shape, int)
+        slam._objects(k, pri if seen else none, inst, depth, None)
+    (tr,) = slam.tracker.tracks.values()
+    frames = [r[0] for r in slam.rows.all()]
+    if restarted:
+        assert slam.restarted == 1 and tr.hits == 1 and frames == [1 + gap]
+    else:
+        assert slam.restarted == 0 and tr.hits == 3 and frames == [0, 1, 1 + gap]
 
 
 def test_flow_velocity_is_the_median_scene_flow_and_refuses_one_carried_off_the_target():
