@@ -1453,11 +1453,7 @@ class DynamicSLAM:
                 and t_s - track.filter.t > cfg.young_max_gap_s + 1e-6
             )
             if stale:  # a young track's measurements must come close together to confirm it
-                self.rows.drop(track.young_rows)
-                if self.smoother is not None:
-                    self.smoother.hist.pop(track.id, None)
-                track.filter, track.hits, track.young_rows = None, 0, []
-                self.restarted += 1
+                self._restart_young(track)
             if cfg.target_gate > 0 and track.filter is not None and (confirmed or cfg.young_restart):
                 _, xp, Pp = track.filter.predict(t_s)
                 S = Pp[:3, :3] + (np.eye(3) * sigma**2 if gate_cov is None else gate_cov)
@@ -1466,11 +1462,7 @@ class DynamicSLAM:
                     if confirmed:
                         self.gated += 1
                         continue  # the track coasts on its prediction
-                    self.rows.drop(track.young_rows)  # a young track: its first masks were not this target's
-                    if self.smoother is not None:
-                        self.smoother.hist.pop(track.id, None)
-                    track.filter, track.hits, track.young_rows = None, 0, []
-                    self.restarted += 1
+                    self._restart_young(track)  # a young track: its first masks were not this target's
             air = track.class_id in fmt.AIRCRAFT_CLASSES and (moving or not tests)  # a parked one stays put
             accel = cfg.target_accel_sigma_air if air else cfg.target_accel_sigma
             if track.filter is None:
@@ -1494,6 +1486,15 @@ class DynamicSLAM:
             gone = [tid for tid in self.smoother.hist if k - self.tracker.tracks[tid].last_frame > self.tracker.max_gap]
             for row, x in self.smoother.end(gone):
                 self.rows.f[row] = x
+
+    def _restart_young(self, track) -> None:
+        """A track not yet confirmed starts again at its next measurement: its rows so far dropped
+        (young_restart, young_max_gap_s)."""
+        self.rows.drop(track.young_rows)
+        if self.smoother is not None:
+            self.smoother.hist.pop(track.id, None)
+        track.filter, track.hits, track.young_rows = None, 0, []
+        self.restarted += 1
 
     def _body(
         self,
