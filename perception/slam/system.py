@@ -745,7 +745,7 @@ class DynamicSLAM:
         self._sgm_depth: np.ndarray | None = None  # this frame's stereo depth before the targets' planes
         self._lr: tuple[np.ndarray, np.ndarray] | None = None  # this frame's images (_split_merged)
         self.split_masks = 0  # masks parted between two tracks (_split_merged)
-        self.restarted = 0  # young tracks started again (SlamConfig.young_restart)
+        self.restarted = 0  # young tracks started again (SlamConfig.young_restart, young_max_gap_s)
         self.next_landmark = 0
         self.window = None
         if self.cfg.backend == "window":
