@@ -54,10 +54,13 @@ class Track:
     # merged mask may hold its pixels; SLAM's _split_merged parts such a mask by it)
     ghost: np.ndarray | None = None
     young_rows: list = field(default_factory=list)  # its rows while not yet confirmed (SlamConfig.young_restart)
+    # the class it takes instead of its votes' (SLAM sets it: a target seen flying high above the
+    # ground that its masks call a ground vehicle; SlamConfig.airborne_height_m)
+    aloft: int | None = None
 
     @property
     def class_id(self) -> int:
-        return self.votes.most_common(1)[0][0]
+        return self.aloft if self.aloft is not None else self.votes.most_common(1)[0][0]
 
 
 def _nonzero(mask: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

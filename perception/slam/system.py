@@ -93,6 +93,11 @@ SPLIT_MIN_HITS = 2  # the lost track's measurements: a target seen twice before 
 SPLIT_DEPTH_TOL_M = 1.0
 SPLIT_SURFACE_M = 4.0
 SPLIT_MIN_APART_M = 2.5  # the two tracks' predicted places: nearer, they are one target's two tracks
+# the ground under a target (SlamConfig.airborne_height_m): this low percentile of the heights of
+# the static map's points within this horizontal radius, where it has at least this many
+AIRBORNE_GROUND_RADIUS_M = 15.0
+AIRBORNE_GROUND_PERCENTILE = 10.0
+AIRBORNE_GROUND_POINTS = 5
 TRACK_SNAP_PX = 0.1  # see DynamicSLAM._track: a landmark's track goes on only this near its keypoint
 FAR_FALLBACK_INLIERS = 3  # fewer near static points than this many times min_inliers: far ones join
 # the fastest scene flow a young track's heading is taken from (SlamConfig.flow_heading_hits), m/s
@@ -377,6 +382,19 @@ class SlamConfig:
     # 15 / 22.5 deg; no other sequence moved by more than 0.02 m; IDF1 0.804 -> 0.803); GT priors
     # unchanged (0.434 / 0.581 m, every sequence's RMSE the same)
     young_max_gap_s: float = 0.5
+    # a track whose centre stands more than this (m) above the ground the static map shows round
+    # it (AIRBORNE_GROUND_*) flies: where its masks call it a ground vehicle, it takes the aircraft
+    # class among its votes, or the one whose body's height best matches its mask's (until it comes
+    # down to half this height). The world's up is the IMU's: without the IMU, off. 0 = off.
+    # Session 34: the learned segmenter called air-threat's helicopters tanks or jeeps (8 tracks of
+    # phase 0, 530 of its 2,262 m^2), and a tank's body placed them 4 m off across the ray. On the
+    # final maps of phase 0 the matched ground targets stood -1.2 to 4.5 m above the ground so
+    # measured and the aircraft 11 to 32 m (but two short tracks matched to helicopters, 2 m).
+    # Over the four phases (`python -m eval.draws ... --priors learned-s18 [--set
+    # airborne_height_m=0]`), learned priors 0.587 / 0.731 -> 0.568 / 0.706 m (air-threat seed 13
+    # 2.36 -> 2.03, seed 14 0.79 -> 0.62 m median; seed 11 1.21 -> 1.20, worse at 0 and 7.5 deg,
+    # 1.12 -> 1.20 m); GT priors the same bytes (their classes are right)
+    airborne_height_m: float = 8.0
     # a mask of fewer pixels gives its track no position measurement (its class vote still
     # counts): at 640x480 that is under ~6x6 px, a target 150 m away, where the mask's disparity
     # (1-1.5 px) cannot be fitted and SGM's errs by tens of metres; the learned detector, which runs
@@ -612,6 +630,7 @@ class SlamConfig:
             "reid_frames",
             "min_hits",
             "young_max_gap_s",
+            "airborne_height_m",
             "flow_heading_hits",
             "target_gate",
             "min_target_px",
@@ -746,6 +765,8 @@ class DynamicSLAM:
         self._lr: tuple[np.ndarray, np.ndarray] | None = None  # this frame's images (_split_merged)
         self.split_masks = 0  # masks parted between two tracks (_split_merged)
         self.restarted = 0  # young tracks started again (SlamConfig.young_restart, young_max_gap_s)
+        self.aloft = 0  # tracks given an aircraft class for flying (SlamConfig.airborne_height_m)
+        self._ground: tuple[int, np.ndarray] = (-1, np.zeros((0, 3)))  # (frame, its map points) (_height_above_ground)
         self.next_landmark = 0
         self.window = None
         if self.cfg.backend == "window":
@@ -1409,6 +1430,8 @@ class DynamicSLAM:
             n_px = int(masks[tag].sum())
             if n_px < cfg.min_target_px:
                 continue  # too few pixels to place it: the track keeps its vote, coasts on its filter
+            if cfg.airborne_height_m > 0 and self.imu_on and track.filter is not None:
+                self._check_aloft(track, masks[tag], depth)
             c = centroid(masks[tag], depth, self.K, self.X[-1], track.class_id)
             if c is None or not np.all(np.isfinite(c)):
                 continue
@@ -1486,6 +1509,49 @@ class DynamicSLAM:
             gone = [tid for tid in self.smoother.hist if k - self.tracker.tracks[tid].last_frame > self.tracker.max_gap]
             for row, x in self.smoother.end(gone):
                 self.rows.f[row] = x
+
+    def _check_aloft(self, track, mask: np.ndarray, depth: np.ndarray) -> None:
+        """Sets or clears ``track.aloft`` (SlamConfig.airborne_height_m) from its filter's height
+        above the ground round it; leaves it where the map shows too little ground there."""
+        if track.votes.most_common(1)[0][0] in fmt.AIRCRAFT_CLASSES:
+            track.aloft = None  # its masks say it is an aircraft: their class stands
+            return
+        h = self._height_above_ground(track.filter.position)
+        if h is None:
+            return
+        limit = self.cfg.airborne_height_m if track.aloft is None else self.cfg.airborne_height_m / 2
+        if h <= limit:
+            track.aloft = None
+        elif track.aloft is None:
+            track.aloft = self._aircraft_class(track, mask, depth)
+            track.yaw, track.heading, track.research, track.flip = None, None, None, []  # the ground body's
+            self.aloft += 1
+
+    def _height_above_ground(self, p: np.ndarray) -> float | None:
+        """p's height (m, world z up) above the static map's ground round it, or None where the map
+        has fewer than AIRBORNE_GROUND_POINTS points within AIRBORNE_GROUND_RADIUS_M of it."""
+        k = len(self.X)
+        if self._ground[0] != k:  # the map's points, gathered once a frame
+            self._ground = (k, np.concatenate(self.map_pts) if self.map_pts else np.zeros((0, 3)))
+        G = self._ground[1]
+        near = (G[:, 0] - p[0]) ** 2 + (G[:, 1] - p[1]) ** 2 < AIRBORNE_GROUND_RADIUS_M**2
+        if int(near.sum()) < AIRBORNE_GROUND_POINTS:
+            return None
+        return float(p[2] - np.percentile(G[near, 2], AIRBORNE_GROUND_PERCENTILE))
+
+    def _aircraft_class(self, track, mask: np.ndarray, depth: np.ndarray) -> int:
+        """The aircraft class a flying track takes: the most voted among its votes, else the one
+        whose body's height (its template's) is nearest its mask's (rows x depth / fy)."""
+        voted = [c for c, _ in track.votes.most_common() if c in fmt.AIRCRAFT_CLASSES]
+        if voted:
+            return voted[0]
+        bodies = {c: self.templates[c] for c in sorted(fmt.AIRCRAFT_CLASSES) if c in self.templates}
+        z = depth[mask & (depth > 0)]
+        if not bodies or len(z) == 0:
+            return min(fmt.AIRCRAFT_CLASSES)
+        rows = np.flatnonzero(mask.any(1))
+        height = (rows[-1] - rows[0] + 1) * float(np.median(z)) / self.K[1, 1]
+        return min(bodies, key=lambda c: abs(float(np.ptp(bodies[c].points[:, 2])) - height))
 
     def _restart_young(self, track) -> None:
         """A track not yet confirmed starts again at its next measurement: its rows so far dropped
@@ -1835,6 +1901,7 @@ class DynamicSLAM:
             "target_reidentifications": self.reids,
             "target_masks_split": self.split_masks,
             "target_tracks_restarted": self.restarted,
+            "target_tracks_aloft": self.aloft,
             "target_body_fits": self.body_fits,
             "target_measurements_gated": self.gated,
             "target_headings_turned": self.flips,

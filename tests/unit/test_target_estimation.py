@@ -726,3 +726,61 @@ def test_a_nearer_target_hiding_a_lost_track_keeps_its_pixels():
         a, b, mA, mB, assoc, masks, cls = _merge_scene(slam, hider)
         assert slam.split_masks == 0 and list(masks) == [3] and np.array_equal(masks[3], mA | mB)
         assert b.last_frame == 10
+
+
+def _grounded_slam(rng):
+    """A SLAM with the shipped bodies whose map holds a field of ground points at z 0 +- 0.2 m
+    round the origin, a tenth of them treetops 8-12 m up."""
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    slam = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets=""))
+    slam.X = [np.eye(4)]
+    P = np.column_stack([rng.uniform(-30, 30, 400), rng.uniform(-30, 30, 400), rng.normal(0.0, 0.2, 400)])
+    P[::10, 2] += rng.uniform(8, 12, 40)
+    slam.map_pts = [P]
+    return slam
+
+
+@pytest.mark.parametrize(
+    "z, votes, rows, aloft",
+    [
+        (20.0, {2: 5}, 60, 4),  # a "tank" 20 m up, 7.5 m tall at 50 m: the helicopter's body is the nearest
+        (20.0, {2: 5}, 4, 5),  # 0.5 m tall: the UAV's
+        (20.0, {2: 5, 5: 1}, 60, 5),  # an aircraft among its votes wins
+        (3.0, {2: 5}, 60, None),  # on the ground (a rise of 3 m): its votes stand
+        (20.0, {4: 5}, 60, None),  # its masks call it an aircraft already
+    ],
+)
+def test_a_track_flying_high_above_the_ground_takes_an_aircraft_class(z, votes, rows, aloft):
+    """A track whose filter stands more than airborne_height_m above the ground the static map
+    shows round it, and whose masks call it a ground vehicle, takes an aircraft class; the map's
+    treetops do not lift the ground."""
+    from collections import Counter
+
+    slam = _grounded_slam(np.random.default_rng(4))
+    tr = _lost_track(slam, 1, 2, [3.0, -4.0, z], [0.0, 0.0, 0.0], last_frame=0, t=0.0)
+    tr.votes = Counter(votes)
+    mask = np.zeros((240, 320), bool)
+    mask[100 : 100 + rows, 100:160] = True
+    depth = np.where(mask, 50.0, 0.0).astype(np.float32)
+    slam._check_aloft(tr, mask, depth)
+    assert tr.aloft == aloft and tr.class_id == (aloft if aloft is not None else max(votes, key=votes.get))
+    assert slam.aloft == (aloft is not None)
+
+
+def test_an_aircraft_class_taken_for_flying_holds_down_to_half_the_height_and_needs_ground_to_judge():
+    slam = _grounded_slam(np.random.default_rng(5))
+    tr = _lost_track(slam, 1, 2, [0.0, 0.0, 20.0], [0.0, 0.0, 0.0], last_frame=0, t=0.0)
+    mask = np.zeros((240, 320), bool)
+    mask[100:160, 100:160] = True
+    depth = np.where(mask, 50.0, 0.0).astype(np.float32)
+    for z, expect in ((20.0, 4), (6.0, 4), (3.0, None), (6.0, None)):  # set above 8 m, cleared below 4 m
+        tr.filter.x[2] = z
+        slam._check_aloft(tr, mask, depth)
+        assert tr.aloft == expect, z
+    tr.filter.x[:3] = [100.0, 0.0, 20.0]  # 70 m beyond the map: no ground to judge by, nothing changes
+    slam._check_aloft(tr, mask, depth)
+    assert tr.aloft is None
+    slam.cfg = SlamConfig(imu="off", class_offsets="", airborne_height_m=-1.0)
+    with pytest.raises(ValueError, match="airborne_height_m"):
+        slam.cfg.resolved()
