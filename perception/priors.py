@@ -139,18 +139,22 @@ def gt_priors_frame(seq: fmt.Sequence, i: int, min_pixels: int = 1) -> FramePrio
 
 def gt_detections(inst: np.ndarray, class_of: dict[int, int], min_pixels: int = 1) -> list[dict]:
     """Detections (class, score 1, box) of the instances of a ground-truth instance image."""
-    ids, counts = np.unique(inst[inst > 0], return_counts=True)
+    from scipy.ndimage import find_objects
+
+    counts = np.bincount(inst.ravel())
+    boxes = find_objects(inst)  # each instance's bounding rows and columns (instance j at j - 1)
     dets = []
-    for j, c in zip(ids.tolist(), counts.tolist(), strict=True):
-        if c < min_pixels:
+    for j in np.flatnonzero(counts[1:]).tolist():
+        j += 1
+        if counts[j] < min_pixels:
             continue
-        ys, xs = np.nonzero(inst == j)
+        rows, cols = boxes[j - 1]
         dets.append(
             {
                 "id": j,
                 "class_id": class_of[j],
                 "score": 1.0,
-                "box_xyxy": [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)],
+                "box_xyxy": [float(cols.start), float(rows.start), float(cols.stop), float(rows.stop)],
             }
         )
     return dets

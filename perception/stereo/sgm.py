@@ -66,19 +66,41 @@ class SGMStereo:
             mode=MODES[p.mode],
         )
         self.subpixel = _subpixel_table(subpixel, p)
+        # SGBM's disparities are whole sixteenths of a pixel from -1 (none) to the range: each one's
+        # depth, looked up (the same floats as computing them, a quarter of the time)
+        fixed = np.arange(-16, 16 * p.num_disparities, dtype=np.int16)
+        self._depth_of = self._depth(self._corrected(fixed.astype(np.float32) / 16.0))
 
-    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    def _fixed(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """SGBM's disparity map (int16, 1/16 px; -16 = none) and, with pad_left, where a pixel's
+        match would lie left of the right image (None without)."""
         gl = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
         gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
         n = self.params.num_disparities if self.params.pad_left else 0
         if n:
             gl = cv2.copyMakeBorder(gl, 0, 0, n, 0, cv2.BORDER_CONSTANT, value=0)
             gr = cv2.copyMakeBorder(gr, 0, 0, n, 0, cv2.BORDER_CONSTANT, value=0)
-        d = self.matcher.compute(gl, gr).astype(np.float32) / 16.0
-        if n:
-            d = np.ascontiguousarray(d[:, n:])
-            d[d > np.arange(d.shape[1], dtype=np.float32)] = -1.0  # its match would lie left of the right image
+        d = self.matcher.compute(gl, gr)
+        if not n:
+            return d, None
+        d = np.ascontiguousarray(d[:, n:])
+        return d, d > 16 * np.arange(d.shape[1], dtype=np.int32)
+
+    def _corrected(self, d: np.ndarray) -> np.ndarray:
         return self.subpixel.apply(d) if self.subpixel is not None else d
+
+    def _depth(self, d: np.ndarray) -> np.ndarray:
+        ok = d >= self.params.min_disparity_px
+        depth = np.zeros(d.shape, np.float32)
+        depth[ok] = self.fx * self.baseline_m / d[ok]
+        return depth
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        d16, outside = self._fixed(left, right)
+        d = d16.astype(np.float32) / 16.0
+        if outside is not None:
+            d[outside] = -1.0
+        return self._corrected(d)
 
     def settings(self) -> dict:
         """The params and the sub-pixel table in use, for a run's resolved config."""
@@ -91,10 +113,10 @@ class SGMStereo:
         return {**self.params.to_dict(), "subpixel": table}
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        d = self.disparity(left, right)
-        ok = d >= self.params.min_disparity_px
-        depth = np.zeros(d.shape, np.float32)
-        depth[ok] = self.fx * self.baseline_m / d[ok]
+        d16, outside = self._fixed(left, right)
+        depth = self._depth_of[d16.astype(np.intp) + 16]
+        if outside is not None:
+            depth[outside] = 0.0
         return depth
 
 
