@@ -99,3 +99,19 @@ def test_missing_or_broken_tables_say_how_to_make_one(tmp_path):
         load_table(bad)
     with pytest.raises(ValueError, match="one row per range"):
         SubpixelTable((10.0, 20.0), np.zeros((1, STEPS)), {})
+
+
+@pytest.mark.parametrize("pad_left", [False, True])
+@pytest.mark.parametrize("subpixel", ["default", None])
+def test_the_looked_up_depth_is_fx_b_over_the_corrected_disparity(pad_left, subpixel):
+    """SGMStereo's depth comes from a table of SGBM's fixed-point disparities: the same float32
+    values as fx * b / disparity(), 0 where that is below min_disparity_px or missing."""
+    left, right, _ = _ramp_pair(3)
+    st = SGMStereo(381.0, 0.4, SGMParams(pad_left=pad_left), subpixel=subpixel)
+    d = st.disparity(left, right)
+    ok = d >= st.params.min_disparity_px
+    want = np.zeros(d.shape, np.float32)
+    want[ok] = np.float32(381.0 * 0.4) / d[ok]
+    got = st(left, right)
+    assert got.dtype == np.float32 and ok.mean() > 0.5
+    np.testing.assert_array_equal(got, want)
