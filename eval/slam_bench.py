@@ -6,8 +6,10 @@ priors precomputed; memory flat over 2,000 frames, the window bounds it).
 Generates the scenario once into the benchmark cache (or reuses it), runs `bfm slam`'s
 DynamicSLAM over it and samples the process's resident memory every ``--every`` frames. Prints
 SLAM frames/s (the per-frame work, images and priors read from disk excluded, as ORB-SLAM's
-figure is quoted), the median per-stage ms, the RSS at a few points and its growth per 1,000
-frames over the second half of the run; writes slam_bench.json (and the run output) to --out.
+figure is quoted), the process's CPU time per frame over the run (all threads, reading included:
+on a shared machine steadier than frames/s, which its load moves) and the cores it kept busy, the
+median per-stage ms, the RSS at a few points and its growth per 1,000 frames over the second half
+of the run; writes slam_bench.json (and the run output) to --out.
 """
 
 from __future__ import annotations
@@ -65,13 +67,13 @@ def slam_bench(
         if bar is not None:
             bar.update(1)
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         slam.run(seq, src, progress=False, on_frame=on_frame, read_ahead=read_ahead, limit=n)
     finally:
         if src is not None:
             src.close()
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     if bar is not None:
         bar.close()
     r = slam.result()
@@ -93,6 +95,10 @@ def slam_bench(
         "settings": settings or {},
         "slam_fps": r["fps"],
         "loop_fps_with_reading": n / wall,
+        # the work itself, steadier than frames/s on a shared machine: the process's CPU time over
+        # the run (all its threads, the reading included) per frame, and the cores it kept busy
+        "cpu_ms_per_frame": 1000 * cpu / n,
+        "cores_busy": cpu / wall,
         "median_ms_per_stage": timing,
         "frames_lost": len(r["lost"]),
         "rss_mb": [[int(a), float(b)] for a, b in samples],
@@ -138,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     marks = [pts[0], pts[len(pts) // 4], pts[len(pts) // 2], pts[-1]]
     print(
         f"{r['frames']} frames at {r['image_size'][0]}x{r['image_size'][1]}: SLAM {r['slam_fps']:.1f} frames/s "
-        f"({r['loop_fps_with_reading']:.1f} with reading), {r['frames_lost']} lost; RSS "
+        f"({r['loop_fps_with_reading']:.1f} with reading), {r['frames_lost']} lost; CPU {r['cpu_ms_per_frame']:.0f} ms "
+        f"a frame on {r['cores_busy']:.2f} cores; RSS "
         + ", ".join(f"{m:.0f} MB at {k}" for k, m in marks)
         + f"; growth {r['rss_growth_mb_per_1000_frames_second_half']:.1f} MB per 1000 frames (second half)"
     )
