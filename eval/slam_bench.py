@@ -82,7 +82,8 @@ def slam_bench(
     fr = np.array([s[0] for s in samples], float)
     m = np.array([s[1] for s in samples])
     half = fr >= fr[-1] / 2
-    slope = float(np.polyfit(fr[half], m[half], 1)[0] * 1000) if half.sum() >= 2 else float("nan")
+    # None where the second half holds fewer than two samples (a short run): NaN is not JSON
+    slope = float(np.polyfit(fr[half], m[half], 1)[0] * 1000) if half.sum() >= 2 else None
     timing = {k: float(np.median(v)) for k, v in slam.timing.items() if v}
     res = {
         "sequence": str(seq_dir),
@@ -147,7 +148,12 @@ def main(argv: list[str] | None = None) -> int:
         f"({r['loop_fps_with_reading']:.1f} with reading), {r['frames_lost']} lost; CPU {r['cpu_ms_per_frame']:.0f} ms "
         f"a frame on {r['cores_busy']:.2f} cores; RSS "
         + ", ".join(f"{m:.0f} MB at {k}" for k, m in marks)
-        + f"; growth {r['rss_growth_mb_per_1000_frames_second_half']:.1f} MB per 1000 frames (second half)"
+        + "; growth "
+        + (
+            "n/a (too few memory samples: run more frames or lower --every)"
+            if r["rss_growth_mb_per_1000_frames_second_half"] is None
+            else f"{r['rss_growth_mb_per_1000_frames_second_half']:.1f} MB per 1000 frames (second half)"
+        )
     )
     print("ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["median_ms_per_stage"].items()))
     return 0

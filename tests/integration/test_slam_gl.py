@@ -295,3 +295,25 @@ def test_loose_mode_estimates_the_gyro_bias_from_the_visual_rotations(long_seq, 
     assert main(["slam", "--seq", str(long_seq), "--out", str(off), "--priors", "gt", "--no-gyro-bias", "--quiet"]) == 0
     meta = json.loads((off / "run.json").read_text())
     assert meta["config"]["gyro_bias"] is False and meta["gyro_bias_rad_s"] is None
+
+
+def test_slam_bench_on_a_short_run_writes_strict_json_and_says_its_memory_growth_is_unknown(seq_dir, tmp_path, capsys):
+    import os
+
+    from eval.bench import content_hash
+    from eval.slam_bench import main as bench_main
+
+    from tests.integration.conftest import N_FRAMES
+
+    cfg = config.load("default", {"frames": N_FRAMES})
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    os.symlink(seq_dir, cache / f"{cfg.name}-s{cfg.seed}-{content_hash(cfg, cfg.seed)}")  # the shared sequence
+    argv = ["--scenario", "default", "--frames", str(N_FRAMES), "--limit", "4", "--cache", str(cache)]
+    assert bench_main([*argv, "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "4 frames at" in out and "growth n/a (too few memory samples" in out
+    text = (tmp_path / "o" / "slam_bench.json").read_text()
+    r = json.loads(text, parse_constant=lambda c: pytest.fail(f"slam_bench.json holds {c}"))
+    assert r["rss_growth_mb_per_1000_frames_second_half"] is None
+    assert r["frames"] == 4 and r["cpu_ms_per_frame"] > 0 and 0 < r["cores_busy"] <= os.cpu_count() + 0.5
