@@ -302,7 +302,6 @@ def test_slam_bench_on_a_short_run_writes_strict_json_and_says_its_memory_growth
 
     from eval.bench import content_hash
     from eval.slam_bench import main as bench_main
-
     from tests.integration.conftest import N_FRAMES
 
     cfg = config.load("default", {"frames": N_FRAMES})
