@@ -395,6 +395,14 @@ class SlamConfig:
     # 2.36 -> 2.03, seed 14 0.79 -> 0.62 m median; seed 11 1.21 -> 1.20, worse at 0 and 7.5 deg,
     # 1.12 -> 1.20 m); GT priors the same bytes (their classes are right)
     airborne_height_m: float = 8.0
+    # a track's class is its masks' classes voted by their pixels, not one vote a mask: a near
+    # view's large mask is classified more surely than a far one's few pixels. Session 35, learned
+    # priors, phase 0 (`python -m eval.sweep ... --priors learned-s18 --set vote_by_pixels=false`):
+    # 0.559 / 0.672 -> 0.556 / 0.663 m (better on 8 of the 24, worse on 2: convoy seed 10 0.567 ->
+    # 0.576, air-threat seed 14 0.631 -> 0.645 m; the square root of the pixels: 0.556 / 0.665 m);
+    # over the four phases (`python -m eval.draws ... --priors learned-s18`) 0.568 / 0.706 -> 0.568
+    # / 0.700 m, every draw's mean lower. GT priors: the same bytes (a track's masks are one class)
+    vote_by_pixels: bool = True
     # a mask of fewer pixels gives its track no position measurement (its class vote still
     # counts): at 640x480 that is under ~6x6 px, a target 150 m away, where the mask's disparity
     # (1-1.5 px) cannot be fitted and SGM's errs by tens of metres; the learned detector, which runs
@@ -1426,8 +1434,8 @@ class DynamicSLAM:
             self._reidentify(k, t_s, assoc, masks, cls, depth)
         self.assoc = {k: assoc, k - 1: self.assoc.get(k - 1, {})}
         for tag, track in assoc.items():
-            track.votes[cls[tag]] += 1
             n_px = int(masks[tag].sum())
+            track.votes[cls[tag]] += n_px if cfg.vote_by_pixels else 1
             if n_px < cfg.min_target_px:
                 continue  # too few pixels to place it: the track keeps its vote, coasts on its filter
             if cfg.airborne_height_m > 0 and self.imu_on and track.filter is not None:

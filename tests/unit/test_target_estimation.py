@@ -535,7 +535,7 @@ def test_a_mask_too_small_to_place_gives_no_measurement_but_keeps_its_vote():
         pri = SimpleNamespace(detections=[{"id": 5, "class_id": 8}])
         slam._objects(0, pri, np.where(mask, 5, 0), depth, None)
         (tr,) = slam.tracker.tracks.values()
-        assert tr.votes[8] == 1
+        assert tr.votes[8] == mask.sum()  # its vote: its pixels (vote_by_pixels)
         assert (tr.hits == 1) == placed and (tr.filter is not None) == placed
 
 
@@ -561,7 +561,7 @@ def test_a_mask_cut_by_the_image_border_gives_no_centroid_measurement():
         pri = SimpleNamespace(detections=[{"id": 5, "class_id": 8}])
         slam._objects(0, pri, np.where(mask, 5, 0), depth, None)
         (tr,) = slam.tracker.tracks.values()
-        assert tr.votes[8] == 1
+        assert tr.votes[8] == mask.sum()  # its vote: its pixels (vote_by_pixels)
         assert (tr.hits == 1) == placed and (tr.filter is not None) == placed, (at_border, cut_centroids)
 
 
@@ -784,3 +784,26 @@ def test_an_aircraft_class_taken_for_flying_holds_down_to_half_the_height_and_ne
     slam.cfg = SlamConfig(imu="off", class_offsets="", airborne_height_m=-1.0)
     with pytest.raises(ValueError, match="airborne_height_m"):
         slam.cfg.resolved()
+
+
+@pytest.mark.parametrize("by_pixels, expected", [(True, 2), (False, 6)])
+def test_a_tracks_class_is_voted_by_its_masks_pixels(by_pixels, expected):
+    """A target coming nearer, its three smaller masks (12 to 20 px square) the segmenter calls a
+    jeep, its two larger ones (28 and 32 px) a tank: voted by the pixels, 800 against 1,808, the
+    near views win (vote_by_pixels); one vote a mask, the jeep's three."""
+    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
+    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", vote_by_pixels=by_pixels)
+    slam = DynamicSLAM(meta, cfg)
+    P = np.array([0.0, 0.0, 30.0])
+    slam.X, slam.t_ns = [], []
+    for k, (half, cls) in enumerate([(6, 6), (8, 6), (10, 6), (14, 2), (16, 2)]):
+        slam.X.append(np.eye(4))
+        slam.t_ns.append(k * 100_000_000)
+        mask = _mask_at(K, P, half=half)
+        depth = np.where(mask, P[2], 0.0).astype(np.float32)
+        slam._masks, slam._refined = {5: mask}, {5}
+        slam._objects(k, SimpleNamespace(detections=[{"id": 5, "class_id": cls}]), np.where(mask, 5, 0), depth, None)
+    (tr,) = slam.tracker.tracks.values()
+    assert tr.class_id == expected and sum(tr.votes.values()) == (800 + 1808 if by_pixels else 5)
+    assert list(slam.rows.all())[-1][3] == expected  # the rows carry the class too
