@@ -198,10 +198,11 @@ def test_smoother_turns_with_the_world():
         np.testing.assert_allclose(a[k], b[k], atol=1e-6)
 
 
-def _slam():
+def _slam(**cfg):
+    """A SLAM on a 320x240 camera (fx 400, baseline 0.4 m) with the given SlamConfig fields."""
     K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
     meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
-    s = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets=""))
+    s = DynamicSLAM(meta, SlamConfig(imu="off", class_offsets="", **cfg))
     s.X = [np.eye(4)]
     return s
 
@@ -456,10 +457,8 @@ def test_a_young_tracks_measurements_must_come_close_together(gap, max_gap_s, re
     there, its two rows never reported, when that is longer than young_max_gap_s: five
     measurements spread thin over a sequence (a fragment of a mask now and then) do not confirm a
     track. Within the gap, or with the rule off (0), it goes on."""
-    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
-    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
-    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", young_max_gap_s=max_gap_s)
-    slam = DynamicSLAM(meta, cfg)
+    slam = _slam(body_templates="", young_max_gap_s=max_gap_s)
+    K = slam.K
     P = np.array([0.0, 0.0, 30.0])
     mask = _mask_at(K, P)
     depth = np.where(mask, P[2], 0.0).astype(np.float32)
@@ -791,10 +790,8 @@ def test_a_tracks_class_is_voted_by_its_masks_pixels(by_pixels, expected):
     """A target coming nearer, its three smaller masks (12 to 20 px square) the segmenter calls a
     jeep, its two larger ones (28 and 32 px) a tank: voted by the pixels, 800 against 1,808, the
     near views win (vote_by_pixels); one vote a mask, the jeep's three."""
-    K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
-    meta = SimpleNamespace(K=K, baseline_m=0.4, T_body_cam0=np.eye(4), raw={})
-    cfg = SlamConfig(imu="off", class_offsets="", body_templates="", vote_by_pixels=by_pixels)
-    slam = DynamicSLAM(meta, cfg)
+    slam = _slam(body_templates="", vote_by_pixels=by_pixels)
+    K = slam.K
     P = np.array([0.0, 0.0, 30.0])
     slam.X, slam.t_ns = [], []
     for k, (half, cls) in enumerate([(6, 6), (8, 6), (10, 6), (14, 2), (16, 2)]):
