@@ -56,6 +56,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from perception.slam import zbuffer
 from perception.slam.objects import _nonzero
 from perception.stereo.refine import median1d
 from sim.geometry import rpy_to_rot
@@ -434,16 +435,19 @@ def _nearest(on: np.ndarray, at: np.ndarray | None = None) -> tuple[np.ndarray, 
     """Row and column of the nearest `on` cell for every cell of a small boolean grid (or only for
     the cells of the boolean grid ``at``, in their row-major order)."""
     src = np.where(on, 0, 255).astype(np.uint8)
+    return _nearest_cells(src, np.flatnonzero(on), None if at is None else np.flatnonzero(at))
+
+
+def _nearest_cells(src: np.ndarray, on: np.ndarray, at: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """_nearest of the grid whose distance-transform input is ``src`` (0 on the `on` cells, 255
+    elsewhere), given also the flat indices of the `on` cells and of the cells asked about (None:
+    all, as grids)."""
     _, lab = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
-    cells = np.flatnonzero(on)
     # each `on` cell's label (they are numbered in row-major order, but this does not rely on it)
     where = np.zeros(lab.max() + 1, np.int64)
-    where[lab.ravel()[cells]] = cells
-    flat = where[lab[at] if at is not None else lab]
-    return np.divmod(flat, on.shape[1])
-
-
-_K3 = np.ones((3, 3), np.uint8)
+    where[lab.ravel()[on]] = on
+    flat = where[lab.ravel()[at] if at is not None else lab]
+    return np.divmod(flat, src.shape[1])
 
 
 def _inverse_depth_plane(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -517,43 +521,28 @@ class _Scene:
         """Front depth of the points per cell (inf where none), holes of one cell closed."""
         return self.render_cam((P_w - self.T[:3, 3]) @ self.T[:3, :3])
 
-    def render_cam(self, Pc: np.ndarray, far_first: bool = False, covered: bool = False) -> np.ndarray:
-        """render() of points already in the camera frame; ``far_first``: they come in order of
-        falling depth already (the z-buffer then needs no sort); ``covered``: only where the depth
-        is finite (the cells the points cover, holes closed)."""
-        z = Pc[:, 2]
-        if far_first and len(z) and z[-1] > 0.1:  # the nearest is in front: all are
-            u = self.K[0, 0] * Pc[:, 0] / z + self.K[0, 2]
-            v = self.K[1, 1] * Pc[:, 1] / z + self.K[1, 2]
-        else:
-            zs = np.where(z > 1e-6, z, np.nan)
-            u = self.K[0, 0] * Pc[:, 0] / zs + self.K[0, 2]
-            v = self.K[1, 1] * Pc[:, 1] / zs + self.K[1, 2]
-            ok = np.isfinite(u) & (z > 0.1)
-            u, v, z = u[ok], v[ok], z[ok]
-        ci = np.floor((u - self.x0 + 0.5) / self.g).astype(np.int64)
-        ri = np.floor((v - self.y0 + 0.5) / self.g).astype(np.int64)
-        inside = (ci >= 0) & (ci < self.wc) & (ri >= 0) & (ri < self.hc)
-        Z = np.full(self.hc * self.wc, np.inf, np.float64)
-        idx, zi = ri[inside] * self.wc + ci[inside], z[inside]
-        # the z-buffer: written far to near, each cell keeps the last, nearest write (the same as
-        # np.minimum.at, 3x faster; numpy assigns repeated indices in order)
-        if far_first:
-            Z[idx] = zi
-        else:
-            o = np.argsort(zi)[::-1]
-            Z[idx[o]] = zi[o]
-        Z = Z.reshape(self.hc, self.wc)
-        C = np.isfinite(Z)
-        # holes of one cell closed, with the nearest depth round them
-        closed = cv2.morphologyEx(C.view(np.uint8), cv2.MORPH_CLOSE, _K3).view(bool)
-        if covered:
-            return closed | C
-        holes = closed & ~C
-        if holes.any():
-            filled = cv2.erode(np.where(C, Z, 1e6).astype(np.float32), _K3)
-            Z[holes] = filled[holes]
-        return Z
+    def render_cam(
+        self, Pc: np.ndarray, far_first: bool = False, covered: bool = False, shift: np.ndarray | None = None
+    ) -> np.ndarray:
+        """render() of points already in the camera frame (plus ``shift``, m, where given: the
+        same as adding it first); ``far_first``: they come in order of falling depth already (the
+        z-buffer then needs no sort); ``covered``: only where the depth is finite (the cells the
+        points cover, holes closed). Compiled (zbuffer.py): the same numbers as its numpy form."""
+        Pc = np.ascontiguousarray(Pc, dtype=np.float64).reshape(-1, 3)
+        s = _NO_SHIFT if shift is None else np.asarray(shift, np.float64)
+        K = self.K
+        draw = zbuffer.covered if covered else zbuffer.render
+        args = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), self.x0, self.y0, self.g)
+        return draw(Pc, s, *args, self.hc, self.wc, bool(far_first))
+
+    def mismatched(self, Z: np.ndarray) -> int:
+        """The outline's mismatched cells of a drawing Z of render_cam: mask cells it leaves
+        uncovered, and its cells where the camera sees past it to free space."""
+        return int(zbuffer.mismatched(Z, self.M, self.carvable, self.Db, CARVE_MARGIN_M))
+
+
+_NO_SHIFT = np.zeros(3)
+_NO_CELLS = np.zeros((0, 0), bool)  # zbuffer.classify without a swept envelope
 
 
 def _fit_at(
@@ -583,30 +572,28 @@ def _fit_at(
         Sc = Sc[np.argsort(-Sc[:, 2], kind="stable")]
     t_wc = scene.T[:3, 3]
     for done in range(1, iters + 1):  # noqa: B007 - the count is reported
-        Z = scene.render_cam(Qc + (c - t_wc) @ R_wc, far_first=True)
-        C = np.isfinite(Z)
-        M = scene.M
+        Z = scene.render_cam(Qc, far_first=True, shift=(c - t_wc) @ R_wc)
         # the mask must lie in the envelope (a gun may point anywhere it swept); free space must not
         # hold the occupied body
         if S is not None and (swept is None or np.linalg.norm(c - c_swept) > m_per_cell):
             swept, c_swept = (
-                scene.render_cam(Sc + (c - t_wc) @ R_wc, far_first=True, covered=True),
+                scene.render_cam(Sc, far_first=True, covered=True, shift=(c - t_wc) @ R_wc),
                 c.copy(),
             )  # re-drawn per cell moved
-        E = C if S is None else C | swept
-        uncovered = M & ~E
-        touched = bool((M & C).any())
-        free = C & scene.carvable & (scene.Db > Z + CARVE_MARGIN_M)
-        both = scene.Mz & C
+        env = swept if S is not None else _NO_CELLS
+        src, on, uncovered, free, both, touched = zbuffer.classify(
+            Z, env, scene.M, scene.Mz, scene.carvable, scene.Db, CARVE_MARGIN_M
+        )
         # silhouette: pull toward uncovered target cells, push out of free space (camera x right, y down)
+        cx, cy = scene.cx.ravel(), scene.cy.ravel()
         rx, ry = [], []
-        if uncovered.any() and E.any():
-            ny, nx = _nearest(E, uncovered)
-            rx.append(scene.cx[uncovered] - nx)
-            ry.append(scene.cy[uncovered] - ny)
-        if free.any():
-            rx.append(-scene.toM_x[free])
-            ry.append(-scene.toM_y[free])
+        if len(uncovered) and len(on):
+            ny, nx = _nearest_cells(src, on, uncovered)
+            rx.append(cx[uncovered] - nx)
+            ry.append(cy[uncovered] - ny)
+        if len(free):
+            rx.append(-scene.toM_x.ravel()[free])
+            ry.append(-scene.toM_y.ravel()[free])
         dxy = np.zeros(2)
         nsil = 0
         if rx:
@@ -618,13 +605,14 @@ def _fit_at(
             w = _huber_w(rn, max(2 * m_per_cell, 0.2)) * (rn < OUTLIER_M)
             dxy = (w[:, None] * r).sum(0) / max(w.sum(), 1e-9)
         dz, rd, rc = 0.0, np.zeros(0), np.zeros(0)
-        if both.any():
-            rd = (scene.Dm - Z)[both]
+        if len(both):
+            Dm, Zb = scene.Dm.ravel()[both], Z.ravel()[both]
+            rd = Dm - Zb
             w = _huber_w(rd - median1d(rd), 0.5)
             dz = float((w * rd).sum() / w.sum())
             rc = rd
             if scene.planar:  # the measured depth is one plane over the mask: so is what the cost compares it with
-                rc = scene.Dm[both] - _inverse_depth_plane(scene.cx[both], scene.cy[both], Z[both])
+                rc = Dm - _inverse_depth_plane(cx[both], cy[both], Zb)
         depth_cost = (float(np.sqrt(np.mean(rc**2))) if len(rc) else 1.0) / max(tpl.radius_m, 1.0)
         cost = nsil / scene.nM + depth_weight * depth_cost
         # one Gauss-Newton step on the groups' means: the silhouette moves the body across the view
@@ -662,9 +650,8 @@ def shape_cost(scene: _Scene, tpl: BodyTemplate, fit: BodyFit, reach_m: float = 
     u = ray / max(float(np.linalg.norm(ray)), 1e-9)
     best = np.inf
     for dz in np.arange(-reach_m, reach_m + 1e-9, SHAPE_STEP_M):
-        Z = scene.render_cam(Qc + (fit.centre + dz * u - t_wc) @ R_wc, far_first=True)
-        C = np.isfinite(Z)
-        bad = int((scene.M & ~C).sum() + (C & scene.carvable & (scene.Db > Z + CARVE_MARGIN_M)).sum())
+        Z = scene.render_cam(Qc, far_first=True, shift=(fit.centre + dz * u - t_wc) @ R_wc)
+        bad = scene.mismatched(Z)
         best = min(best, bad / scene.nM)
     return best
 
