@@ -58,7 +58,6 @@ import numpy as np
 
 from perception.slam import zbuffer
 from perception.slam.objects import _nonzero
-from perception.stereo.refine import median1d
 from sim.geometry import rpy_to_rot
 
 DEFAULT_TEMPLATES = Path(__file__).resolve().parents[2] / "assets" / "models" / "target_templates.json"
@@ -426,11 +425,6 @@ class HeadingSearch:
         return yaw
 
 
-def _huber_w(r: np.ndarray, k: float) -> np.ndarray:
-    a = np.abs(r)
-    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
-
-
 def _nearest(on: np.ndarray, at: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Row and column of the nearest `on` cell for every cell of a small boolean grid (or only for
     the cells of the boolean grid ``at``, in their row-major order)."""
@@ -438,16 +432,28 @@ def _nearest(on: np.ndarray, at: np.ndarray | None = None) -> tuple[np.ndarray, 
     return _nearest_cells(src, np.flatnonzero(on), None if at is None else np.flatnonzero(at))
 
 
-def _nearest_cells(src: np.ndarray, on: np.ndarray, at: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def _nearest_cells(
+    src: np.ndarray, on: np.ndarray, at: np.ndarray | None, box: tuple[int, int, int, int] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """_nearest of the grid whose distance-transform input is ``src`` (0 on the `on` cells, 255
     elsewhere), given also the flat indices of the `on` cells and of the cells asked about (None:
-    all, as grids)."""
+    all, as grids). ``box`` (rows r0:r1, columns c0:c1, holding the `on` cells and those asked
+    about): the transform runs on that part of the grid alone, the same answer at a fraction of
+    the cost (a chamfer distance's shortest paths keep within the box of their two ends; tests)."""
+    W = src.shape[1]
+    if box is not None and at is not None:
+        r0, r1, c0, c1 = box
+        w = c1 - c0
+        sub = np.ascontiguousarray(src[r0:r1, c0:c1])
+        flat = _nearest_cells(sub, (on // W - r0) * w + on % W - c0, (at // W - r0) * w + at % W - c0)
+        rows, cols = flat
+        return rows + r0, cols + c0
     _, lab = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
     # each `on` cell's label (they are numbered in row-major order, but this does not rely on it)
     where = np.zeros(lab.max() + 1, np.int64)
     where[lab.ravel()[on]] = on
     flat = where[lab.ravel()[at] if at is not None else lab]
-    return np.divmod(flat, src.shape[1])
+    return np.divmod(flat, W)
 
 
 def _inverse_depth_plane(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -543,6 +549,7 @@ class _Scene:
 
 _NO_SHIFT = np.zeros(3)
 _NO_CELLS = np.zeros((0, 0), bool)  # zbuffer.classify without a swept envelope
+_NO_INDEX = np.zeros(0, np.int64)
 
 
 def _fit_at(
@@ -581,43 +588,30 @@ def _fit_at(
                 c.copy(),
             )  # re-drawn per cell moved
         env = swept if S is not None else _NO_CELLS
-        src, on, uncovered, free, both, touched = zbuffer.classify(
+        src, on, uncovered, free, both, touched, box = zbuffer.classify(
             Z, env, scene.M, scene.Mz, scene.carvable, scene.Db, CARVE_MARGIN_M
         )
-        # silhouette: pull toward uncovered target cells, push out of free space (camera x right, y down)
-        cx, cy = scene.cx.ravel(), scene.cy.ravel()
-        rx, ry = [], []
+        # silhouette: pull toward uncovered target cells, push out of free space (camera x right, y
+        # down), Huber, and no say for cells far from the body: an unmodelled part (a raised rack)
+        # or a mask that took in something else would drag it. Depth: the Huber mean of the
+        # target cells drawn (compiled, zbuffer.step_residuals)
+        ny = nx = _NO_INDEX
         if len(uncovered) and len(on):
-            ny, nx = _nearest_cells(src, on, uncovered)
-            rx.append(cx[uncovered] - nx)
-            ry.append(cy[uncovered] - ny)
-        if len(free):
-            rx.append(-scene.toM_x.ravel()[free])
-            ry.append(-scene.toM_y.ravel()[free])
-        dxy = np.zeros(2)
-        nsil = 0
-        if rx:
-            r = np.column_stack([np.concatenate(rx), np.concatenate(ry)]).astype(float) * m_per_cell
-            nsil = len(r)
-            rn = np.linalg.norm(r, axis=1)
-            # Huber, and no say for cells far from the body: an unmodelled part (a raised rack) or a
-            # mask that took in something else would drag it
-            w = _huber_w(rn, max(2 * m_per_cell, 0.2)) * (rn < OUTLIER_M)
-            dxy = (w[:, None] * r).sum(0) / max(w.sum(), 1e-9)
-        dz, rd, rc = 0.0, np.zeros(0), np.zeros(0)
-        if len(both):
-            Dm, Zb = scene.Dm.ravel()[both], Z.ravel()[both]
-            rd = Dm - Zb
-            w = _huber_w(rd - median1d(rd), 0.5)
-            dz = float((w * rd).sum() / w.sum())
-            rc = rd
-            if scene.planar:  # the measured depth is one plane over the mask: so is what the cost compares it with
-                rc = Dm - _inverse_depth_plane(cx[both], cy[both], Zb)
-        depth_cost = (float(np.sqrt(np.mean(rc**2))) if len(rc) else 1.0) / max(tpl.radius_m, 1.0)
+            ny, nx = _nearest_cells(src, on, uncovered, box)
+        Zf = Z.ravel()
+        dx, dy, nsil, dz, ms = zbuffer.step_residuals(
+            uncovered, ny, nx, free, scene.toM_y.ravel(), scene.toM_x.ravel(), both, scene.Dm.ravel(), Zf,
+            scene.wc, m_per_cell, max(2 * m_per_cell, 0.2), OUTLIER_M,
+        )  # fmt: skip
+        if len(both) and scene.planar:
+            # the measured depth is one plane over the mask: so is what the cost compares it with
+            cx, cy = scene.cx.ravel()[both], scene.cy.ravel()[both]
+            ms = float(np.mean((scene.Dm.ravel()[both] - _inverse_depth_plane(cx, cy, Zf[both])) ** 2))
+        depth_cost = (float(np.sqrt(ms)) if len(both) else 1.0) / max(tpl.radius_m, 1.0)
         cost = nsil / scene.nM + depth_weight * depth_cost
         # one Gauss-Newton step on the groups' means: the silhouette moves the body across the view
         # (camera x, y), the depth along it (camera z)
-        step = R_wc @ np.array([dxy[0], dxy[1], dz])
+        step = R_wc @ np.array([dx, dy, dz])
         if np.linalg.norm(step) < tol_m:
             break
         if last is not None:  # the cell grid makes it hop back and forth about the minimum: damp that

@@ -146,7 +146,8 @@ def classify(Z, swept, M, Mz, carvable, Db, margin):
     ``swept`` grid; an empty swept array: none) as OpenCV's distance-transform input (0 on E,
     255 elsewhere) and its cells; target cells (M) E leaves uncovered; drawn cells where the
     camera sees more than ``margin`` m past the body (carvable, Db: free space); drawn target
-    cells with a depth (Mz); and whether any target cell is drawn."""
+    cells with a depth (Mz); whether any target cell is drawn; and the box (rows r0:r1, columns
+    c0:c1) of the envelope's and the uncovered cells, where their nearest envelope cells lie."""
     hc, wc = Z.shape
     n = hc * wc
     has_swept = swept.size == n
@@ -157,6 +158,7 @@ def classify(Z, swept, M, Mz, carvable, Db, margin):
     both = np.empty(n, np.int64)
     n_on = n_unc = n_free = n_both = 0
     touched = False
+    r0, r1, c0, c1 = hc, 0, wc, 0
     for r in range(hc):
         for c in range(wc):
             k = r * wc + c
@@ -169,6 +171,8 @@ def classify(Z, swept, M, Mz, carvable, Db, margin):
             elif M[r, c]:
                 unc[n_unc] = k
                 n_unc += 1
+            if e or M[r, c]:
+                r0, r1, c0, c1 = min(r0, r), max(r1, r + 1), min(c0, c), max(c1, c + 1)
             if drawn:
                 touched = touched or M[r, c]
                 if carvable[r, c] and Db[r, c] > Z[r, c] + margin:
@@ -177,4 +181,107 @@ def classify(Z, swept, M, Mz, carvable, Db, margin):
                 if Mz[r, c]:
                     both[n_both] = k
                     n_both += 1
-    return src, on[:n_on], unc[:n_unc], free[:n_free], both[:n_both], touched
+    return src, on[:n_on], unc[:n_unc], free[:n_free], both[:n_both], touched, (r0, r1, c0, c1)
+
+
+@njit(cache=True, nogil=True)
+def _block(a, lo, n):
+    """numpy's sum of a block of at most 128 values: eight running sums when there are eight."""
+    if n < 8:
+        s = 0.0
+        for i in range(lo, lo + n):
+            s += a[i]
+        return s
+    r = a[lo : lo + 8].copy()
+    i = 8
+    while i < n - n % 8:
+        for j in range(8):
+            r[j] += a[lo + i + j]
+        i += 8
+    s = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        s += a[lo + i]
+        i += 1
+    return s
+
+
+@njit(cache=True, nogil=True)
+def _sum(a, lo, n):
+    """numpy's sum of a[lo:lo + n], the same float to the bit: its pairwise summation halves a run
+    of more than 128 values (the first half a multiple of 8) and adds the halves' sums. Without
+    recursion (numba's cache of a recursive function crashed on loading): the blocks are summed
+    left to right, each with its depth in the tree of halves, and two sums of one depth on top of
+    the stack are siblings, added into their parent."""
+    if n <= 128:
+        return _block(a, lo, n)
+    todo = np.empty((64, 3), np.int64)  # runs still to sum (start, length, depth), the next on top
+    vals, deps = np.empty(64), np.empty(64, np.int64)
+    todo[0, 0], todo[0, 1], todo[0, 2] = lo, n, 0
+    t, nv = 1, 0
+    while t:
+        t -= 1
+        start, m, d = todo[t, 0], todo[t, 1], todo[t, 2]
+        if m <= 128:
+            v = _block(a, start, m)
+            while nv and deps[nv - 1] == d:
+                nv -= 1
+                v = vals[nv] + v
+                d -= 1
+            vals[nv], deps[nv] = v, d
+            nv += 1
+        else:
+            h = m // 2
+            h -= h % 8
+            todo[t, 0], todo[t, 1], todo[t, 2] = start + h, m - h, d + 1
+            todo[t + 1, 0], todo[t + 1, 1], todo[t + 1, 2] = start, h, d + 1
+            t += 2
+    return vals[0]
+
+
+@njit(cache=True, nogil=True)
+def _huber(a, k):
+    return 1.0 if a <= k else k / max(a, 1e-12)
+
+
+@njit(cache=True, nogil=True)
+def step_residuals(unc, ny, nx, free, toM_y, toM_x, both, Dm, Z, wc, m_per_cell, huber_m, outlier_m):
+    """A fit step's robust means (bodies._fit_at), the numbers numpy gave: the silhouette's
+    (dx, dy) (m, camera x right, y down) from each uncovered target cell's offset to its nearest
+    envelope cell (ny, nx) and each free-space cell's offset away from the mask (toM_y, toM_x),
+    Huber-weighted (``huber_m``) and with no say beyond ``outlier_m``; how many such cells; the
+    depth's Huber mean of the target cells drawn (``both``: Dm - Z) and the mean of its squares."""
+    n_unc, n = len(nx), len(nx) + len(free)
+    ox, oy, w = np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        if i < n_unc:
+            k = unc[i]
+            ix, iy = k % wc - nx[i], k // wc - ny[i]
+        else:
+            k = free[i - n_unc]
+            ix, iy = -toM_x[k], -toM_y[k]
+        ox[i], oy[i] = float(ix) * m_per_cell, float(iy) * m_per_cell
+        rn = math.sqrt(ox[i] * ox[i] + oy[i] * oy[i])
+        w[i] = _huber(rn, huber_m) * (1.0 if rn < outlier_m else 0.0)
+    dx = dy = 0.0
+    if n:
+        for i in range(n):  # numpy sums along the rows one by one
+            dx += w[i] * ox[i]
+            dy += w[i] * oy[i]
+        ws = max(_sum(w, 0, n), 1e-9)
+        dx, dy = dx / ws, dy / ws
+    m = len(both)
+    dz = ms = 0.0
+    if m:
+        rd = np.empty(m)
+        for i in range(m):
+            rd[i] = Dm[both[i]] - Z[both[i]]
+        p = np.sort(rd)  # the median, as numpy's partition gives it
+        med = p[m // 2] if m % 2 else (p[m // 2 - 1] + p[m // 2]) / 2
+        wd, wr, sq = np.empty(m), np.empty(m), np.empty(m)
+        for i in range(m):
+            wd[i] = _huber(abs(rd[i] - med), 0.5)
+            wr[i] = wd[i] * rd[i]
+            sq[i] = rd[i] * rd[i]
+        dz = _sum(wr, 0, m) / _sum(wd, 0, m)
+        ms = _sum(sq, 0, m) / m
+    return dx, dy, n, dz, ms

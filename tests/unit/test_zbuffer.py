@@ -3,6 +3,10 @@ as its numpy and OpenCV formulation written out here: the z-buffer, the one-cell
 OpenCV's morphology (the grid's border included), the cells of a fit step and the outline's
 mismatched cells, on random drawings of random grids."""
 
+import os
+import subprocess
+import sys
+
 import cv2
 import numpy as np
 import pytest
@@ -109,13 +113,114 @@ def test_a_fit_steps_cells_and_the_outlines_mismatches_are_numpys(seed):
     for env in (swept, np.zeros((0, 0), bool)):
         C = np.isfinite(Z)
         E = C | swept if env.size else C
-        src, on, unc, free, both, touched = zbuffer.classify(Z, env, M, Mz, carvable, Db, 0.3)
+        src, on, unc, free, both, touched, box = zbuffer.classify(Z, env, M, Mz, carvable, Db, 0.3)
         np.testing.assert_array_equal(src, np.where(E, 0, 255).astype(np.uint8))
         np.testing.assert_array_equal(on, np.flatnonzero(E))
         np.testing.assert_array_equal(unc, np.flatnonzero(M & ~E))
         np.testing.assert_array_equal(free, np.flatnonzero(C & carvable & (Db > Z + 0.3)))
         np.testing.assert_array_equal(both, np.flatnonzero(Mz & C))
         assert touched == bool((M & C).any())
+        rows, cols = np.nonzero(E | M)
+        assert box == (rows.min(), rows.max() + 1, cols.min(), cols.max() + 1)
     C = np.isfinite(Z)
     bad = int((M & ~C).sum() + (C & carvable & (Db > Z + 0.3)).sum())
     assert zbuffer.mismatched(Z, M, carvable, Db, 0.3) == bad
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_nearest_envelope_cell_found_in_the_box_is_the_whole_grids(seed):
+    """bodies._nearest_cells on the box of the envelope's and the uncovered cells gives the same
+    cells as OpenCV's distance transform of the whole grid (whose chamfer paths keep in the box)."""
+    from perception.slam.bodies import _nearest_cells
+
+    rng = np.random.default_rng(200 + seed)
+    checked = 0
+    for _ in range(300):
+        hc, wc = (int(x) for x in rng.integers(3, 50, 2))
+        yy, xx = np.mgrid[0:hc, 0:wc]
+        blobs = []
+        for _ in range(2):
+            g = np.zeros((hc, wc), bool)
+            for _ in range(int(rng.integers(1, 4))):
+                cy, cx = rng.uniform(0, hc), rng.uniform(0, wc)
+                ry, rx = rng.uniform(1, hc / 2 + 1), rng.uniform(1, wc / 2 + 1)
+                g |= ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 < 1
+            blobs.append(g)
+        E, M = blobs[0] & (rng.random((hc, wc)) < 0.9), blobs[1]
+        Z = np.where(E, 10.0, np.inf)
+        none = np.zeros((0, 0), bool)
+        src, on, unc, _, _, _, box = zbuffer.classify(Z, none, M, M, ~M, np.zeros((hc, wc), np.float32), 0.3)
+        if not len(on) or not len(unc):
+            continue
+        checked += 1
+        for a, b in zip(_nearest_cells(src, on, unc, box), _nearest_cells(src, on, unc), strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert checked > 200
+
+
+def test_the_compiled_sum_is_numpys_to_the_bit():
+    rng = np.random.default_rng(5)
+    for n in [*range(0, 300), 511, 512, 513, 1000, 1024, 2049, 4999]:
+        a = rng.normal(0, 1, n) * 10.0 ** rng.uniform(-4, 4, n)
+        assert zbuffer._sum(a, 0, n) == a.sum(), n
+    a = rng.normal(0, 1, 700)
+    assert zbuffer._sum(a, 100, 450) == a[100:550].sum()
+
+
+def _step_reference(unc, ny, nx, free, toM_y, toM_x, both, Dm, Z, wc, m_per_cell, huber_m, outlier_m):
+    """The numpy form of a fit step's means (bodies._fit_at, session 35)."""
+
+    def huber(r, k):
+        a = np.abs(r)
+        return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
+
+    r = (
+        np.column_stack(
+            [np.concatenate([unc % wc - nx, -toM_x[free]]), np.concatenate([unc // wc - ny, -toM_y[free]])]
+        ).astype(float)
+        * m_per_cell
+    )
+    dxy = np.zeros(2)
+    if len(r):
+        rn = np.linalg.norm(r, axis=1)
+        w = huber(rn, huber_m) * (rn < outlier_m)
+        dxy = (w[:, None] * r).sum(0) / max(w.sum(), 1e-9)
+    dz = ms = 0.0
+    if len(both):
+        rd = (Dm - Z)[both]
+        w = huber(rd - np.median(rd), 0.5)
+        dz = float((w * rd).sum() / w.sum())
+        ms = float(np.mean(rd**2))
+    return dxy[0], dxy[1], len(r), dz, ms
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_a_fit_steps_robust_means_are_numpys(seed):
+    rng = np.random.default_rng(300 + seed)
+    hc, wc = (int(x) for x in rng.integers(2, 60, 2))
+    n = hc * wc
+    cells = rng.permutation(n)
+    unc = np.sort(cells[: int(rng.integers(0, n // 3 + 1))])
+    free = np.sort(cells[n // 3 : n // 3 + int(rng.integers(0, n // 3 + 1))])
+    ny, nx = rng.integers(0, hc, len(unc)), rng.integers(0, wc, len(unc))
+    toM_y, toM_x = rng.integers(-9, 10, n), rng.integers(-9, 10, n)
+    both = np.sort(rng.choice(n, int(rng.integers(0, n)), replace=False))
+    Dm, Z = rng.uniform(5, 50, n), rng.uniform(5, 50, n)
+    args = (unc, ny, nx, free, toM_y, toM_x, both, Dm, Z, wc, float(rng.uniform(0.05, 0.4)), 0.3, 1.5)
+    assert zbuffer.step_residuals(*args) == _step_reference(*args)
+
+
+def test_the_compiled_kernels_load_from_their_cache_in_a_new_process(tmp_path):
+    """numba caches the compiled kernels on disk; a second process loads them (a cached recursive
+    kernel once crashed there): both processes give the same numbers."""
+    code = (
+        "import numpy as np; from perception.slam import zbuffer; a = np.arange(1000.0);"
+        "i = np.arange(500); print(zbuffer._sum(a, 0, 1000), zbuffer.step_residuals("
+        "i[:0], i[:0], i[:0], i[:0], i, i, i, a, a[::-1].copy(), 10, 0.1, 0.3, 1.5))"
+    )
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env) for _ in range(2)]
+    for r in runs:
+        assert r.returncode == 0, r.stderr
+    assert runs[0].stdout == runs[1].stdout
+    assert any(tmp_path.rglob("*.nbi"))  # the second process had a cache to load
