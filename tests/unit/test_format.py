@@ -7,6 +7,7 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -37,6 +38,22 @@ class TestPng:
         assert back.dtype == np.uint8
         assert back.shape == (6, 8, 3)
         np.testing.assert_array_equal(back, img)
+
+    def test_a_camera_image_decodes_to_opencvs_pixels(self, tmp_path: Path):
+        """rgb uint8 asked for as such is decoded by libspng; the pixels are OpenCV's (colour
+        swapped), at each compression level; garbage asked for so is a FormatError all the same."""
+        img = _rng().integers(0, 256, size=(48, 64, 3), dtype=np.uint8)
+        img[:20] = img[0, 0]  # flat rows too, which the PNG filters treat otherwise
+        for level in (0, 3, 9):
+            p = tmp_path / f"cam{level}.png"
+            fmt.write_png(p, img, compression=level)
+            via_cv2 = cv2.cvtColor(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGR2RGB)
+            np.testing.assert_array_equal(fmt.read_png(p, np.uint8, 3), via_cv2)
+            np.testing.assert_array_equal(via_cv2, img)
+        bad = tmp_path / "bad.png"
+        bad.write_bytes(b"\x89PNG\r\n\x1a\n but then nothing")
+        with pytest.raises(FormatError, match="bad.png"):
+            fmt.read_png(bad, np.uint8, 3)
 
     def test_rgb_channel_order_preserved(self, tmp_path: Path):
         img = np.zeros((4, 5, 3), np.uint8)
