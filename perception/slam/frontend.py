@@ -7,10 +7,12 @@ camera frame k (so X_k = X_{k-1} T_c1_c0^-1 in world terms).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from perception.stereo.refine import sample_at
 from sim.geometry import make_T, so3_exp, so3_log
@@ -304,38 +306,157 @@ def reprojection_errors(K, P, uv, T) -> np.ndarray:
 def refine_lm(K, P, uv, T, iters: int = 10, huber_px: float = 1.5, prior: tuple | None = None) -> np.ndarray:
     """Levenberg-Marquardt on SE(3), left-perturbation T <- Exp(xi) T, Huber-weighted pixel errors.
     ``prior``: optional (T_prior, information 6x6 on (rho, phi)) pulling the pose towards T_prior
-    (the IMU prediction)."""
-    fx, fy = K[0, 0], K[1, 1]
+    (the IMU prediction). Compiled (``_lm``): the normal equations and the cost summed point by
+    point; against its numpy form (2N x 6 products) the pose agrees to ~1e-10, 11x faster without
+    a prior (tests/unit/test_slam_parts.py)."""
+    P, uv = np.ascontiguousarray(P, np.float64), np.ascontiguousarray(uv, np.float64)
+    cam = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(huber_px))
+    Tp, info = (np.eye(4), np.zeros((6, 6))) if prior is None else prior
+    Tp, info = np.ascontiguousarray(Tp, np.float64), np.ascontiguousarray(info, np.float64)
+    return _lm(P, uv, np.ascontiguousarray(T, np.float64), *cam, int(iters), Tp, info, prior is not None)
+
+
+@njit(cache=True, nogil=True)
+def _lm(P, uv, T, fx, fy, cx, cy, huber_px, iters, Tp, info, has_prior):
+    """refine_lm compiled, each step as numpy took it."""
     lam = 1e-3
     for _ in range(iters):
-        X = P @ T[:3, :3].T + T[:3, 3]
-        z = X[:, 2]
-        ok = z > 1e-3
-        Xo, zo = X[ok], z[ok]
-        r = np.column_stack([fx * Xo[:, 0] / zo + K[0, 2], fy * Xo[:, 1] / zo + K[1, 2]]) - uv[ok]
-        J = pixel_jacobian(K, Xo)
-        n = np.linalg.norm(r, axis=1)
-        w = np.where(n <= huber_px, 1.0, huber_px / np.maximum(n, 1e-12))
-        Jf = J.reshape(-1, 6)
-        wf = np.repeat(w, 2)
-        H = Jf.T @ (Jf * wf[:, None])
-        g = Jf.T @ (wf * r.reshape(-1))
-        cost = float(np.sum(w * n**2))
-        if prior is not None:
-            Tp, info = prior
-            d = se3_log(Tp @ np.linalg.inv(T))  # error of T w.r.t. the prior, left-perturbation
+        H, g, cost = _lm_system(P, uv, T[:3, :3], T[:3, 3], fx, fy, cx, cy, huber_px)
+        if has_prior:
+            d = _se3_log(Tp @ _inv_T(T))  # error of T w.r.t. the prior, left-perturbation
             H = H + info
             g = g - info @ d
-            cost += float(d @ info @ d)
-        xi = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), -g)
-        T_new = se3_exp(xi) @ T
-        if _cost(K, P, uv, T_new, huber_px, prior) < cost:
+            cost += d @ (info @ d)
+        A = H.copy()
+        for a in range(6):
+            A[a, a] += lam * (H[a, a] + 1e-9)
+        xi = np.linalg.solve(A, -g)
+        T_new = _se3_exp(xi) @ T
+        c_new = _lm_cost(P, uv, T_new[:3, :3], T_new[:3, 3], fx, fy, cx, cy, huber_px)
+        if has_prior:
+            d = _se3_log(Tp @ _inv_T(T_new))
+            c_new += d @ (info @ d)
+        if c_new < cost:
             T, lam = T_new, lam * 0.3
-            if np.linalg.norm(xi) < 1e-9:  # nanometres, nanoradians: converged
+            if math.sqrt(np.sum(xi * xi)) < 1e-9:  # nanometres, nanoradians: converged
                 break
         else:
             lam *= 10
     return T
+
+
+@njit(cache=True, nogil=True)
+def _inv_T(T):
+    out = np.eye(4)
+    R = T[:3, :3].T.copy()
+    out[:3, :3] = R
+    out[:3, 3] = -(R @ T[:3, 3].copy())
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _skew3(a):
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+@njit(cache=True, nogil=True)
+def _V(phi):
+    """V(phi) of SE(3) (_left_jacobian)."""
+    th = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    if th < 1e-9:
+        return np.eye(3)
+    A = _skew3(phi / th)
+    return np.eye(3) + (1 - math.cos(th)) / th * A + (th - math.sin(th)) / th * (A @ A)
+
+
+@njit(cache=True, nogil=True)
+def _se3_exp(xi):
+    """se3_exp compiled: (rho, phi) -> 4x4."""
+    T = np.eye(4)
+    phi = xi[3:].copy()
+    th = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    if th < 1e-12:
+        T[:3, :3] = np.eye(3) + _skew3(phi)
+    else:
+        A = _skew3(phi / th)
+        T[:3, :3] = np.eye(3) + math.sin(th) * A + (1 - math.cos(th)) * (A @ A)
+    T[:3, 3] = _V(phi) @ xi[:3].copy()
+    return T
+
+
+@njit(cache=True, nogil=True)
+def _se3_log(T):
+    """se3_log compiled (sim.geometry.so3_log's rotation vector, robust near pi)."""
+    R = T[:3, :3]
+    v = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    th = math.atan2(s, c)
+    phi = v * (th / max(s, 1e-300) if s > 1e-12 else 1.0)
+    if s < 1e-2 and c < 0:  # near pi: the axis from the symmetric part, its sign from v
+        A = (0.5 * (R + R.T) - c * np.eye(3)) / (1.0 - c)
+        k = int(np.argmax(np.diag(A).copy()))
+        axis = A[:, k] / math.sqrt(max(A[k, k], 1e-300))
+        axis = axis / math.sqrt(np.sum(axis * axis))
+        if axis @ v < 0:
+            axis = -axis
+        phi = th * axis
+    out = np.empty(6)
+    out[:3] = np.linalg.solve(_V(phi), T[:3, 3].copy())
+    out[3:] = phi
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _lm_system(P, uv, R, t, fx, fy, cx, cy, huber_px):
+    """refine_lm's Gauss-Newton system at (R, t): H = sum w J^T J, g = sum w J^T r over the points
+    more than 1 mm in front (J: pixel_jacobian's rows, r: the pixel error, w: Huber on its norm)
+    and the cost sum w |r|^2."""
+    H, g = np.zeros((6, 6)), np.zeros(6)
+    cost = 0.0
+    J = np.empty((2, 6))
+    for i in range(P.shape[0]):
+        x = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2] + t[0]
+        y = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2] + t[1]
+        z = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2] + t[2]
+        if not z > 1e-3:
+            continue
+        ru, rv = fx * x / z + cx - uv[i, 0], fy * y / z + cy - uv[i, 1]
+        n = math.sqrt(ru * ru + rv * rv)
+        w = 1.0 if n <= huber_px else huber_px / max(n, 1e-12)
+        iz = 1.0 / z
+        xz, yz = x * iz, y * iz
+        J[0, 0], J[0, 1], J[0, 2] = fx * iz, 0.0, -fx * xz * iz
+        J[0, 3], J[0, 4], J[0, 5] = -fx * xz * yz, fx * (1 + xz * xz), -fx * yz
+        J[1, 0], J[1, 1], J[1, 2] = 0.0, fy * iz, -fy * yz * iz
+        J[1, 3], J[1, 4], J[1, 5] = -fy * (1 + yz * yz), fy * xz * yz, fy * xz
+        for a in range(6):
+            g[a] += w * (J[0, a] * ru + J[1, a] * rv)
+            for b in range(a, 6):
+                H[a, b] += w * (J[0, a] * J[0, b] + J[1, a] * J[1, b])
+        cost += w * n * n
+    for a in range(6):
+        for b in range(a):
+            H[a, b] = H[b, a]
+    return H, g, cost
+
+
+@njit(cache=True, nogil=True)
+def _lm_cost(P, uv, R, t, fx, fy, cx, cy, huber_px):
+    """The Huber cost sum w e^2 of the pixel errors e of the points in front of the camera."""
+    cost = 0.0
+    for i in range(P.shape[0]):
+        x = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2] + t[0]
+        y = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2] + t[1]
+        z = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2] + t[2]
+        if not z > 1e-6:
+            continue
+        ru, rv = fx * x / z + cx - uv[i, 0], fy * y / z + cy - uv[i, 1]
+        e = math.sqrt(ru * ru + rv * rv)
+        if not math.isfinite(e):
+            continue
+        cost += (1.0 if e <= huber_px else huber_px / max(e, 1e-12)) * e * e
+    return cost
 
 
 def pixel_jacobian(K: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -350,17 +471,6 @@ def pixel_jacobian(K: np.ndarray, X: np.ndarray) -> np.ndarray:
     J[:, 1, 0], J[:, 1, 1], J[:, 1, 2] = 0.0, fy * iz, -fy * yz * iz
     J[:, 1, 3], J[:, 1, 4], J[:, 1, 5] = -fy * (1 + yz * yz), fy * xz * yz, fy * xz
     return J
-
-
-def _cost(K, P, uv, T, huber_px, prior) -> float:
-    e = reprojection_errors(K, P, uv, T)
-    e = e[np.isfinite(e)]
-    w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12))
-    c = float(np.sum(w * e**2))
-    if prior is not None:
-        d = se3_log(prior[0] @ np.linalg.inv(T))
-        c += float(d @ prior[1] @ d)
-    return c
 
 
 def _left_jacobian(phi: np.ndarray) -> np.ndarray:

@@ -47,6 +47,74 @@ def test_lm_converges_from_a_perturbed_start_and_the_prior_pulls():
     assert np.linalg.norm(T_p[:3, 3] - other[:3, 3]) < np.linalg.norm(T[:3, 3] - other[:3, 3]) / 2
 
 
+def _lm_reference(K, P, uv, T, iters=10, huber_px=1.5, prior=None):
+    """refine_lm's numpy form (session 35): the (2N, 6) Jacobian and its products."""
+
+    def cost(T):
+        e = fe.reprojection_errors(K, P, uv, T)
+        e = e[np.isfinite(e)]
+        c = float(np.sum(np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12)) * e**2))
+        if prior is not None:
+            d = fe.se3_log(prior[0] @ np.linalg.inv(T))
+            c += float(d @ prior[1] @ d)
+        return c
+
+    lam = 1e-3
+    for _ in range(iters):
+        X = P @ T[:3, :3].T + T[:3, 3]
+        ok = X[:, 2] > 1e-3
+        Xo = X[ok]
+        r = np.column_stack([K[0, 0] * Xo[:, 0] / Xo[:, 2] + K[0, 2], K[1, 1] * Xo[:, 1] / Xo[:, 2] + K[1, 2]])
+        r = r - uv[ok]
+        n = np.linalg.norm(r, axis=1)
+        w = np.repeat(np.where(n <= huber_px, 1.0, huber_px / np.maximum(n, 1e-12)), 2)
+        J = fe.pixel_jacobian(K, Xo).reshape(-1, 6)
+        H, g = J.T @ (J * w[:, None]), J.T @ (w * r.reshape(-1))
+        c = float(np.sum(w[::2] * n**2))
+        if prior is not None:
+            d = fe.se3_log(prior[0] @ np.linalg.inv(T))
+            H, g, c = H + prior[1], g - prior[1] @ d, c + float(d @ prior[1] @ d)
+        xi = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), -g)
+        T_new = fe.se3_exp(xi) @ T
+        if cost(T_new) < c:
+            T, lam = T_new, lam * 0.3
+            if np.linalg.norm(xi) < 1e-9:
+                break
+        else:
+            lam *= 10
+    return T
+
+
+@pytest.mark.parametrize("with_prior", [False, True])
+def test_the_compiled_lm_takes_the_steps_of_its_numpy_form(with_prior):
+    """refine_lm (compiled) against its numpy form on noisy views with outliers and points behind
+    the camera: the same pose to 1e-9 (the sums only run in another order)."""
+    rng = np.random.default_rng(11)
+    for _ in range(30):
+        P, T, uv = _scene(rng, int(rng.integers(8, 400)))
+        uv = uv + rng.normal(0, 0.5, uv.shape)
+        out = rng.random(len(uv)) < 0.15
+        uv[out] += rng.normal(0, 30, (out.sum(), 2))
+        P[: int(rng.integers(0, 3))] *= [1, 1, -1]  # behind the camera: left out
+        start = make_T(so3_exp(rng.normal(0, 0.02, 3)), rng.normal(0, 0.2, 3)) @ T
+        prior = (make_T(so3_exp(rng.normal(0, 0.01, 3)), T[:3, 3]), np.diag(rng.uniform(1, 1e4, 6)))
+        prior = prior if with_prior else None
+        ref = _lm_reference(K, P, uv, start, prior=prior)
+        np.testing.assert_allclose(fe.refine_lm(K, P, uv, start, prior=prior), ref, atol=1e-9)
+
+
+def test_the_compiled_se3_exp_and_log_are_the_numpy_ones():
+    rng = np.random.default_rng(12)
+    xis = [np.concatenate([rng.normal(0, 2, 3), rng.normal(0, s, 3)]) for s in (1e-13, 1e-10, 1e-6, 0.3, 1.5)]
+    axis = rng.normal(size=3)
+    xis.append(np.concatenate([[1.0, 2.0, 3.0], (np.pi - 1e-4) * axis / np.linalg.norm(axis)]))  # near pi
+    for xi in xis:
+        np.testing.assert_allclose(fe._se3_exp(xi), fe.se3_exp(xi), atol=1e-12)
+        T = fe.se3_exp(xi)
+        np.testing.assert_allclose(fe._se3_log(T), fe.se3_log(T), atol=1e-9)
+        np.testing.assert_allclose(fe._inv_T(T), inv_T(T), atol=1e-12)
+
+
 def test_se3_exp_log_inverse():
     rng = np.random.default_rng(2)
     for _ in range(20):
