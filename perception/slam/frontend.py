@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 from numba import njit
 
+from perception.numeric import pairwise_sum
 from perception.stereo.refine import sample_at
 from sim.geometry import make_T, so3_exp, so3_log
 
@@ -189,33 +190,94 @@ def _warped_lk(
     ox, oy = (g.ravel() for g in np.meshgrid(a, a))
     side = len(a)
     big = sample_at(I0, uv0[:, :1] + ox[None], uv0[:, 1:] + oy[None]).reshape(-1, side, side)
-    ref = big[:, 1:-1, 1:-1].reshape(len(uv0), -1)
-    g0x = (0.5 * (big[:, 1:-1, 2:] - big[:, 1:-1, :-2])).reshape(len(uv0), -1)
-    g0y = (0.5 * (big[:, 2:, 1:-1] - big[:, :-2, 1:-1])).reshape(len(uv0), -1)
-    inner = np.abs(ox) <= radius
-    inner &= np.abs(oy) <= radius
-    ox, oy = ox[inner], oy[inner]
-    det_a = warp[:, 0, 0] * warp[:, 1, 1] - warp[:, 0, 1] * warp[:, 1, 0]
-    inv = np.stack([warp[:, 1, 1], -warp[:, 0, 1], -warp[:, 1, 0], warp[:, 0, 0]], 1) / det_a[:, None]
-    jx = inv[:, :1] * g0x + inv[:, 2:3] * g0y  # the current image's gradient = A^-T the previous one's
-    jy = inv[:, 1:2] * g0x + inv[:, 3:4] * g0y
-    hxx, hxy, hyy = (jx * jx).sum(1), (jx * jy).sum(1), (jy * jy).sum(1)
-    det = hxx * hyy - hxy**2
-    ok = det > 1e-6
-    safe = np.where(ok, det, 1.0)
-    wx = warp[:, 0, :1] * ox[None] + warp[:, 0, 1:] * oy[None]  # (N, M) warped offsets
-    wy = warp[:, 1, :1] * ox[None] + warp[:, 1, 1:] * oy[None]
+    warp = np.ascontiguousarray(warp, np.float64)
+    ref, jx, jy, hxx, hxy, hyy, ok, safe, wx, wy = _lk_prepare(np.ascontiguousarray(big), warp, radius)
     p = uv1.astype(np.float64).copy()
     act = np.flatnonzero(ok)  # the points still moving
     for _ in range(iters):
-        e = sample_at(I1, p[act, :1] + wx[act], p[act, 1:] + wy[act]) - ref[act]
-        bx, by = -(jx[act] * e).sum(1), -(jy[act] * e).sum(1)
-        step = np.column_stack([hyy[act] * bx - hxy[act] * by, hxx[act] * by - hxy[act] * bx]) / safe[act, None]
-        p[act] += step
-        act = act[np.abs(step).max(1) >= 0.01]  # OpenCV's LK stops at the same step
+        x, y = _lk_at(p, act, wx, wy)
+        act = _lk_step(sample_at(I1, x, y), act, ref, jx, jy, hxx, hxy, hyy, safe, p)
         if not len(act):
             break
     return p, ok
+
+
+# _warped_lk's arithmetic compiled (the images are sampled by OpenCV's remap between), the same
+# numbers as its numpy form (numpy's sums along each window's row: perception.numeric)
+@njit(cache=True, nogil=True)
+def _lk_prepare(big, warp, radius):
+    """Per point, from its previous window one pixel larger (big, float32 (N, side, side)) and its
+    warp (N, 2, 2): the window (ref), the current image's gradient through the warp (jx, jy: the
+    previous one's central differences times A^-T), the Gauss-Newton matrix (hxx, hxy, hyy), where
+    it can be inverted (ok: det > 1e-6; safe: det there, else 1) and the warped offsets (wx, wy)."""
+    N, side = big.shape[0], big.shape[1]
+    M = (side - 2) * (side - 2)
+    ref = np.empty((N, M), np.float32)
+    jx, jy, wx, wy = np.empty((N, M)), np.empty((N, M)), np.empty((N, M)), np.empty((N, M))
+    hxx, hxy, hyy, safe = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
+    ok = np.empty(N, np.bool_)
+    half = np.float32(0.5)
+    xx, xy, yy = np.empty(M), np.empty(M), np.empty(M)
+    for n in range(N):
+        a00, a01, a10, a11 = warp[n, 0, 0], warp[n, 0, 1], warp[n, 1, 0], warp[n, 1, 1]
+        det_a = a00 * a11 - a01 * a10
+        i0, i1, i2, i3 = a11 / det_a, -a01 / det_a, -a10 / det_a, a00 / det_a
+        m = 0
+        for iy in range(1, side - 1):
+            for ix in range(1, side - 1):
+                ref[n, m] = big[n, iy, ix]
+                gx = half * (big[n, iy, ix + 1] - big[n, iy, ix - 1])
+                gy = half * (big[n, iy + 1, ix] - big[n, iy - 1, ix])
+                jx[n, m] = i0 * gx + i2 * gy
+                jy[n, m] = i1 * gx + i3 * gy
+                ox, oy = float(ix - radius - 1), float(iy - radius - 1)
+                wx[n, m] = a00 * ox + a01 * oy
+                wy[n, m] = a10 * ox + a11 * oy
+                xx[m], xy[m], yy[m] = jx[n, m] * jx[n, m], jx[n, m] * jy[n, m], jy[n, m] * jy[n, m]
+                m += 1
+        hxx[n], hxy[n], hyy[n] = pairwise_sum(xx, 0, M), pairwise_sum(xy, 0, M), pairwise_sum(yy, 0, M)
+        det = hxx[n] * hyy[n] - hxy[n] * hxy[n]
+        ok[n] = det > 1e-6
+        safe[n] = det if ok[n] else 1.0
+    return ref, jx, jy, hxx, hxy, hyy, ok, safe, wx, wy
+
+
+@njit(cache=True, nogil=True)
+def _lk_at(p, act, wx, wy):
+    """Where the moving points' windows fall in the current image: p + the warped offsets."""
+    n, M = len(act), wx.shape[1]
+    x, y = np.empty((n, M)), np.empty((n, M))
+    for i in range(n):
+        k = act[i]
+        for m in range(M):
+            x[i, m] = p[k, 0] + wx[k, m]
+            y[i, m] = p[k, 1] + wy[k, m]
+    return x, y
+
+
+@njit(cache=True, nogil=True)
+def _lk_step(sampled, act, ref, jx, jy, hxx, hxy, hyy, safe, p):
+    """One Gauss-Newton step of the moving points from their windows sampled in the current image
+    (float32 (len(act), M)): p moves in place; the points whose step was at least 0.01 px (OpenCV's
+    LK stops at the same) are returned, to move again."""
+    n, M = len(act), ref.shape[1]
+    ex, ey = np.empty(M), np.empty(M)
+    keep = np.empty(n, np.int64)
+    nk = 0
+    for i in range(n):
+        k = act[i]
+        for m in range(M):
+            e = sampled[i, m] - ref[k, m]
+            ex[m], ey[m] = jx[k, m] * e, jy[k, m] * e
+        bx, by = -pairwise_sum(ex, 0, M), -pairwise_sum(ey, 0, M)
+        sx = (hyy[k] * bx - hxy[k] * by) / safe[k]
+        sy = (hxx[k] * by - hxy[k] * bx) / safe[k]
+        p[k, 0] += sx
+        p[k, 1] += sy
+        if max(abs(sx), abs(sy)) >= 0.01:
+            keep[nk] = k
+            nk += 1
+    return keep[:nk]
 
 
 def descriptor_matches(prev: Features, cur: Features, ratio: float = 0.8):

@@ -17,6 +17,8 @@ import math
 import numpy as np
 from numba import njit
 
+from perception.numeric import pairwise_sum
+
 
 @njit(cache=True, nogil=True)
 def _draw(Pc, shift, fx, fy, cx, cy, x0, y0, g, hc, wc, far_first):
@@ -185,60 +187,6 @@ def classify(Z, swept, M, Mz, carvable, Db, margin):
 
 
 @njit(cache=True, nogil=True)
-def _block(a, lo, n):
-    """numpy's sum of a block of at most 128 values: eight running sums when there are eight."""
-    if n < 8:
-        s = 0.0
-        for i in range(lo, lo + n):
-            s += a[i]
-        return s
-    r = a[lo : lo + 8].copy()
-    i = 8
-    while i < n - n % 8:
-        for j in range(8):
-            r[j] += a[lo + i + j]
-        i += 8
-    s = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
-    while i < n:
-        s += a[lo + i]
-        i += 1
-    return s
-
-
-@njit(cache=True, nogil=True)
-def _sum(a, lo, n):
-    """numpy's sum of a[lo:lo + n], the same float to the bit: its pairwise summation halves a run
-    of more than 128 values (the first half a multiple of 8) and adds the halves' sums. Without
-    recursion (numba's cache of a recursive function crashed on loading): the blocks are summed
-    left to right, each with its depth in the tree of halves, and two sums of one depth on top of
-    the stack are siblings, added into their parent."""
-    if n <= 128:
-        return _block(a, lo, n)
-    todo = np.empty((64, 3), np.int64)  # runs still to sum (start, length, depth), the next on top
-    vals, deps = np.empty(64), np.empty(64, np.int64)
-    todo[0, 0], todo[0, 1], todo[0, 2] = lo, n, 0
-    t, nv = 1, 0
-    while t:
-        t -= 1
-        start, m, d = todo[t, 0], todo[t, 1], todo[t, 2]
-        if m <= 128:
-            v = _block(a, start, m)
-            while nv and deps[nv - 1] == d:
-                nv -= 1
-                v = vals[nv] + v
-                d -= 1
-            vals[nv], deps[nv] = v, d
-            nv += 1
-        else:
-            h = m // 2
-            h -= h % 8
-            todo[t, 0], todo[t, 1], todo[t, 2] = start + h, m - h, d + 1
-            todo[t + 1, 0], todo[t + 1, 1], todo[t + 1, 2] = start, h, d + 1
-            t += 2
-    return vals[0]
-
-
-@njit(cache=True, nogil=True)
 def _huber(a, k):
     return 1.0 if a <= k else k / max(a, 1e-12)
 
@@ -267,7 +215,7 @@ def step_residuals(unc, ny, nx, free, toM_y, toM_x, both, Dm, Z, wc, m_per_cell,
         for i in range(n):  # numpy sums along the rows one by one
             dx += w[i] * ox[i]
             dy += w[i] * oy[i]
-        ws = max(_sum(w, 0, n), 1e-9)
+        ws = max(pairwise_sum(w, 0, n), 1e-9)
         dx, dy = dx / ws, dy / ws
     m = len(both)
     dz = ms = 0.0
@@ -282,6 +230,6 @@ def step_residuals(unc, ny, nx, free, toM_y, toM_x, both, Dm, Z, wc, m_per_cell,
             wd[i] = _huber(abs(rd[i] - med), 0.5)
             wr[i] = wd[i] * rd[i]
             sq[i] = rd[i] * rd[i]
-        dz = _sum(wr, 0, m) / _sum(wd, 0, m)
-        ms = _sum(sq, 0, m) / m
+        dz = pairwise_sum(wr, 0, m) / pairwise_sum(wd, 0, m)
+        ms = pairwise_sum(sq, 0, m) / m
     return dx, dy, n, dz, ms

@@ -410,6 +410,61 @@ def test_klt_refine_takes_a_shrunk_flow_to_the_true_motion():
     assert ok.mean() > 0.9 and not ok_flat.any()
 
 
+def _warped_lk_reference(I0, I1, uv0, uv1, warp, radius, iters=10):
+    """_warped_lk's numpy form (session 35)."""
+    from perception.stereo.refine import sample_at
+
+    I0, I1 = I0.astype(np.float32), I1.astype(np.float32)
+    a = np.arange(-radius - 1, radius + 2, dtype=np.float64)
+    ox, oy = (g.ravel() for g in np.meshgrid(a, a))
+    big = sample_at(I0, uv0[:, :1] + ox[None], uv0[:, 1:] + oy[None]).reshape(-1, len(a), len(a))
+    ref = big[:, 1:-1, 1:-1].reshape(len(uv0), -1)
+    g0x = (0.5 * (big[:, 1:-1, 2:] - big[:, 1:-1, :-2])).reshape(len(uv0), -1)
+    g0y = (0.5 * (big[:, 2:, 1:-1] - big[:, :-2, 1:-1])).reshape(len(uv0), -1)
+    inner = (np.abs(ox) <= radius) & (np.abs(oy) <= radius)
+    ox, oy = ox[inner], oy[inner]
+    det_a = warp[:, 0, 0] * warp[:, 1, 1] - warp[:, 0, 1] * warp[:, 1, 0]
+    inv = np.stack([warp[:, 1, 1], -warp[:, 0, 1], -warp[:, 1, 0], warp[:, 0, 0]], 1) / det_a[:, None]
+    jx = inv[:, :1] * g0x + inv[:, 2:3] * g0y
+    jy = inv[:, 1:2] * g0x + inv[:, 3:4] * g0y
+    hxx, hxy, hyy = (jx * jx).sum(1), (jx * jy).sum(1), (jy * jy).sum(1)
+    det = hxx * hyy - hxy**2
+    ok = det > 1e-6
+    safe = np.where(ok, det, 1.0)
+    wx = warp[:, 0, :1] * ox[None] + warp[:, 0, 1:] * oy[None]
+    wy = warp[:, 1, :1] * ox[None] + warp[:, 1, 1:] * oy[None]
+    p = uv1.astype(np.float64).copy()
+    act = np.flatnonzero(ok)
+    for _ in range(iters):
+        e = sample_at(I1, p[act, :1] + wx[act], p[act, 1:] + wy[act]) - ref[act]
+        bx, by = -(jx[act] * e).sum(1), -(jy[act] * e).sum(1)
+        step = np.column_stack([hyy[act] * bx - hxy[act] * by, hxx[act] * by - hxy[act] * bx]) / safe[act, None]
+        p[act] += step
+        act = act[np.abs(step).max(1) >= 0.01]
+        if not len(act):
+            break
+    return p, ok
+
+
+def test_the_compiled_warped_lk_gives_its_numpy_forms_numbers():
+    """_warped_lk (its arithmetic compiled) against its numpy form: the same positions to the bit,
+    on a texture that moves and grows, with flat patches and points at the border."""
+    rng = np.random.default_rng(13)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 1.2)
+    tex[:, 250:] = 90.0  # flat: no gradient there
+    M = np.float32([[1.05, 0.01, -6.0], [-0.02, 1.04, -3.0]])
+    prev, cur = tex.astype(np.uint8), cv2.warpAffine(tex, M, (320, 240), flags=cv2.INTER_CUBIC).astype(np.uint8)
+    uv0 = rng.uniform([0, 0], [320, 240], (300, 2))
+    uv1 = uv0 @ M[:, :2].T.astype(float) + M[:, 2] + rng.normal(0, 0.4, (300, 2))
+    warp = np.broadcast_to(M[:, :2].astype(float), (300, 2, 2)) + rng.normal(0, 0.01, (300, 2, 2))
+    for radius in (2, 4):
+        p, ok = fe._warped_lk(prev, cur, uv0, uv1, warp, radius)
+        p_ref, ok_ref = _warped_lk_reference(prev, cur, uv0, uv1, warp, radius)
+        np.testing.assert_array_equal(ok, ok_ref)
+        np.testing.assert_array_equal(p, p_ref)
+        assert 50 < ok.sum() < 300  # some flat windows left out
+
+
 def test_warped_klt_follows_a_growing_patch_without_overshoot():
     """The camera nears a textured wall: the image grows by 8 % about a point off the window.
     Translation-only LK on keypoints (corners, texture on one side) follows the texture outwards;

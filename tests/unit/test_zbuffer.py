@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from perception.numeric import pairwise_sum
 from perception.slam import zbuffer
 
 K3 = np.ones((3, 3), np.uint8)
@@ -162,9 +163,9 @@ def test_the_compiled_sum_is_numpys_to_the_bit():
     rng = np.random.default_rng(5)
     for n in [*range(0, 300), 511, 512, 513, 1000, 1024, 2049, 4999]:
         a = rng.normal(0, 1, n) * 10.0 ** rng.uniform(-4, 4, n)
-        assert zbuffer._sum(a, 0, n) == a.sum(), n
+        assert pairwise_sum(a, 0, n) == a.sum(), n
     a = rng.normal(0, 1, 700)
-    assert zbuffer._sum(a, 100, 450) == a[100:550].sum()
+    assert pairwise_sum(a, 100, 450) == a[100:550].sum()
 
 
 def _step_reference(unc, ny, nx, free, toM_y, toM_x, both, Dm, Z, wc, m_per_cell, huber_m, outlier_m):
@@ -214,8 +215,9 @@ def test_the_compiled_kernels_load_from_their_cache_in_a_new_process(tmp_path):
     """numba caches the compiled kernels on disk; a second process loads them (a cached recursive
     kernel once crashed there): both processes give the same numbers."""
     code = (
-        "import numpy as np; from perception.slam import zbuffer; a = np.arange(1000.0);"
-        "i = np.arange(500); print(zbuffer._sum(a, 0, 1000), zbuffer.step_residuals("
+        "import numpy as np; from perception.slam import zbuffer; from perception.numeric import pairwise_sum;"
+        "a = np.arange(1000.0);"
+        "i = np.arange(500); print(pairwise_sum(a, 0, 1000), zbuffer.step_residuals("
         "i[:0], i[:0], i[:0], i[:0], i, i, i, a, a[::-1].copy(), 10, 0.1, 0.3, 1.5))"
     )
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
