@@ -475,6 +475,7 @@ class _Scene:
 
     def __init__(self, mask, depth, K, T_w_c, radius_m: float, voxel_m: float, planar: bool = False):
         self.planar = planar
+        self._turned: dict = {}
         ys, xs = _nonzero(mask, depth)
         self.ok = len(xs) >= 10
         if not self.ok:
@@ -523,6 +524,18 @@ class _Scene:
         self.toM_y, self.toM_x = cy - ny, cx - nx
         self.carvable = ~self.M & (self.Db >= 0)
 
+    def in_camera(self, pts: np.ndarray, yaw: float) -> np.ndarray:
+        """Body points (target frame) at heading ``yaw`` in this view's camera axes, far to near
+        (a stable sort: the z-buffer's order for any shift): worked out once per heading, as the
+        view's fits and outline costs come back to the same headings."""
+        key = (id(pts), float(yaw))
+        hit = self._turned.get(key)
+        if hit is None:
+            Qc = (pts @ rot_z(yaw).T) @ self.T[:3, :3]
+            # pts is kept with it, so that its id names no other array while the view lasts
+            hit = self._turned[key] = (pts, Qc[np.argsort(-Qc[:, 2], kind="stable")])
+        return hit[1]
+
     def render(self, P_w: np.ndarray) -> np.ndarray:
         """Front depth of the points per cell (inf where none), holes of one cell closed."""
         return self.render_cam((P_w - self.T[:3, 3]) @ self.T[:3, :3])
@@ -562,9 +575,6 @@ def _fit_at(
     depth_weight: float = DEPTH_WEIGHT,
 ) -> BodyFit:
     K, R_wc = scene.K, scene.T[:3, :3]
-    Rz = rot_z(yaw)
-    Q = tpl.points @ Rz.T
-    S = tpl.swept @ Rz.T if tpl.swept is not None and len(tpl.swept) else None
     c = np.asarray(c0, float).copy()
     m_per_cell = scene.g * scene.zmed / K[0, 0]
     cost, done, touched = np.inf, 0, False
@@ -572,22 +582,19 @@ def _fit_at(
     last, damp = None, 1.0
     # in the camera frame Q + c is Q R + (c - t) R: the body's points turn once per heading, and
     # a shift adds one depth to them all, so their order far to near (the z-buffer's) is fixed too
-    Qc = Q @ R_wc
-    Qc = Qc[np.argsort(-Qc[:, 2], kind="stable")]
-    Sc = S @ R_wc if S is not None else None
-    if Sc is not None:
-        Sc = Sc[np.argsort(-Sc[:, 2], kind="stable")]
+    Qc = scene.in_camera(tpl.points, yaw)
+    Sc = scene.in_camera(tpl.swept, yaw) if tpl.swept is not None and len(tpl.swept) else None
     t_wc = scene.T[:3, 3]
     for done in range(1, iters + 1):  # noqa: B007 - the count is reported
         Z = scene.render_cam(Qc, far_first=True, shift=(c - t_wc) @ R_wc)
         # the mask must lie in the envelope (a gun may point anywhere it swept); free space must not
         # hold the occupied body
-        if S is not None and (swept is None or np.linalg.norm(c - c_swept) > m_per_cell):
+        if Sc is not None and (swept is None or np.linalg.norm(c - c_swept) > m_per_cell):
             swept, c_swept = (
                 scene.render_cam(Sc, far_first=True, covered=True, shift=(c - t_wc) @ R_wc),
                 c.copy(),
             )  # re-drawn per cell moved
-        env = swept if S is not None else _NO_CELLS
+        env = swept if Sc is not None else _NO_CELLS
         src, on, uncovered, free, both, touched, box = zbuffer.classify(
             Z, env, scene.M, scene.Mz, scene.carvable, scene.Db, CARVE_MARGIN_M
         )
@@ -636,10 +643,8 @@ def shape_cost(scene: _Scene, tpl: BodyTemplate, fit: BodyFit, reach_m: float = 
     the range. Far away the stereo errs by metres along the ray, the fit puts each heading's body
     where its depth says, and a body too near or too far for the mask draws too large or too small
     an outline, which another heading's may match better (``fit_body(..., shape=True)``)."""
-    Rz = rot_z(fit.yaw)
     R_wc, t_wc = scene.T[:3, :3], scene.T[:3, 3]
-    Qc = (tpl.points @ Rz.T) @ R_wc
-    Qc = Qc[np.argsort(-Qc[:, 2], kind="stable")]
+    Qc = scene.in_camera(tpl.points, fit.yaw)
     ray = fit.centre - t_wc
     u = ray / max(float(np.linalg.norm(ray)), 1e-9)
     best = np.inf
