@@ -15,7 +15,7 @@ from numba import njit
 def block_sum(a, lo, n):
     """numpy's sum of a block of at most 128 values: eight running sums when there are eight."""
     if n < 8:
-        s = 0.0
+        s = np.zeros(1, a.dtype)[0]  # float32 values are summed in float32, as numpy does
         for i in range(lo, lo + n):
             s += a[i]
         return s
@@ -42,7 +42,7 @@ def pairwise_sum(a, lo, n):
     if n <= 128:
         return block_sum(a, lo, n)
     todo = np.empty((64, 3), np.int64)  # runs still to sum (start, length, depth), the next on top
-    vals, deps = np.empty(64), np.empty(64, np.int64)
+    vals, deps = np.empty(64, a.dtype), np.empty(64, np.int64)
     todo[0, 0], todo[0, 1], todo[0, 2] = lo, n, 0
     t, nv = 1, 0
     while t:

@@ -28,6 +28,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
+
+from perception.numeric import pairwise_sum
 
 
 @dataclass(frozen=True)
@@ -309,21 +312,16 @@ def refine_point_depth(
     a = np.arange(-radius - 1, radius + 2, dtype=np.float64)  # one pixel more for the gradient
     side = len(a)
     big = sample_at(L, q[:, :1] + np.tile(a, side)[None], q[:, 1:] + np.repeat(a, side)[None]).reshape(-1, side, side)
-    ref = big[:, 1:-1, 1:-1].reshape(len(q), -1)
-    g = (0.5 * (big[:, 1:-1, 2:] - big[:, 1:-1, :-2])).reshape(len(q), -1)  # the left window's d/du
-    h = (g * g).sum(1)
+    ref, g, h = _window_gradient(np.ascontiguousarray(big))  # g: the left window's d/du
     b = np.arange(-radius, radius + 1, dtype=np.float64)
     dx, dy = np.tile(b, len(b)), np.repeat(b, len(b))
     d0 = fx_baseline / out[ok]
     d = d0.copy()
     act = np.flatnonzero(h > 1e-6)  # the points still moving; a flat window keeps its start
     for _ in range(iters):
-        xr = q[act, :1] + dx[None] - d[act, None] - slope[act, None] * dy[None]
-        e = sample_at(R, xr, q[act, 1:] + dy[None]) - ref[act]
+        xr, yr = _right_window(q, act, d, slope, dx, dy)
         # at the match the right window is the left one: d e / d d = -(the left window's d/du)
-        step = (g[act] * e).sum(1) / h[act]
-        d[act] += step
-        act = act[np.abs(step) >= 0.01]
+        act = _disparity_step(sample_at(R, xr, yr), act, ref, g, h, d)
         if not len(act):
             break
     good = np.isfinite(d) & (np.abs(d - d0) < max_step_px) & (d > 0.3)
@@ -429,3 +427,61 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# refine_point_depth's arithmetic compiled (OpenCV's remap samples between), the same numbers as
+# its numpy form (numpy's float32 sums along each window's row: perception.numeric)
+@njit(cache=True, nogil=True)
+def _window_gradient(big):
+    """From windows one pixel larger (float32 (N, side, side)): the windows, their d/du (central
+    differences, float32) and its sum of squares per window."""
+    N, side = big.shape[0], big.shape[1]
+    M = (side - 2) * (side - 2)
+    ref, g = np.empty((N, M), np.float32), np.empty((N, M), np.float32)
+    h = np.empty(N, np.float32)
+    sq = np.empty(M, np.float32)
+    half = np.float32(0.5)
+    for n in range(N):
+        m = 0
+        for iy in range(1, side - 1):
+            for ix in range(1, side - 1):
+                ref[n, m] = big[n, iy, ix]
+                g[n, m] = half * (big[n, iy, ix + 1] - big[n, iy, ix - 1])
+                sq[m] = g[n, m] * g[n, m]
+                m += 1
+        h[n] = pairwise_sum(sq, 0, M)
+    return ref, g, h
+
+
+@njit(cache=True, nogil=True)
+def _right_window(q, act, d, slope, dx, dy):
+    """Where the moving points' windows fall in the right image: shifted by their disparity d and
+    sheared by the disparity's slope down the rows."""
+    n, M = len(act), len(dx)
+    x, y = np.empty((n, M)), np.empty((n, M))
+    for i in range(n):
+        k = act[i]
+        for m in range(M):
+            x[i, m] = q[k, 0] + dx[m] - d[k] - slope[k] * dy[m]
+            y[i, m] = q[k, 1] + dy[m]
+    return x, y
+
+
+@njit(cache=True, nogil=True)
+def _disparity_step(sampled, act, ref, g, h, d):
+    """One Gauss-Newton step of the moving points' disparities d (in place) from their right
+    windows (float32); returns the points whose step was at least 0.01 px."""
+    n, M = len(act), ref.shape[1]
+    ge = np.empty(M, np.float32)
+    keep = np.empty(n, np.int64)
+    nk = 0
+    for i in range(n):
+        k = act[i]
+        for m in range(M):
+            ge[m] = g[k, m] * (sampled[i, m] - ref[k, m])
+        step = pairwise_sum(ge, 0, M) / h[k]
+        d[k] += step
+        if abs(step) >= np.float32(0.01):  # numpy compares float32 steps in float32
+            keep[nk] = k
+            nk += 1
+    return keep[:nk]

@@ -110,6 +110,65 @@ def test_point_depth_follows_a_ground_like_disparity_slope():
     np.testing.assert_allclose(refine_point_depth(left, right, flat, np.array([10.0]), depth, fb), [10.0])
 
 
+def _point_depth_reference(left_gray, right_gray, uv, depth_px, depth, fb, radius=4, iters=10, max_step_px=0.5):
+    """refine_point_depth's numpy form (session 35)."""
+    from perception.stereo.refine import _disparity_slope, sample_at
+
+    out = np.asarray(depth_px, np.float64).copy()
+    ok = out > 0
+    H, W = left_gray.shape[:2]
+    L, R = left_gray.astype(np.float32), right_gray.astype(np.float32)
+    q = uv[ok]
+    slope = _disparity_slope(depth, np.clip(np.rint(q).astype(int), 0, [W - 1, H - 1]), fb)
+    a = np.arange(-radius - 1, radius + 2, dtype=np.float64)
+    side = len(a)
+    big = sample_at(L, q[:, :1] + np.tile(a, side)[None], q[:, 1:] + np.repeat(a, side)[None]).reshape(-1, side, side)
+    ref = big[:, 1:-1, 1:-1].reshape(len(q), -1)
+    g = (0.5 * (big[:, 1:-1, 2:] - big[:, 1:-1, :-2])).reshape(len(q), -1)
+    h = (g * g).sum(1)
+    b = np.arange(-radius, radius + 1, dtype=np.float64)
+    dx, dy = np.tile(b, len(b)), np.repeat(b, len(b))
+    d0 = fb / out[ok]
+    d = d0.copy()
+    act = np.flatnonzero(h > 1e-6)
+    for _ in range(iters):
+        xr = q[act, :1] + dx[None] - d[act, None] - slope[act, None] * dy[None]
+        e = sample_at(R, xr, q[act, 1:] + dy[None]) - ref[act]
+        step = (g[act] * e).sum(1) / h[act]
+        d[act] += step
+        act = act[np.abs(step) >= 0.01]
+        if not len(act):
+            break
+    good = np.isfinite(d) & (np.abs(d - d0) < max_step_px) & (d > 0.3)
+    z = out[ok]
+    z[good] = fb / d[good]
+    out[ok] = z
+    return out
+
+
+def test_the_compiled_point_depth_gives_its_numpy_forms_numbers():
+    """refine_point_depth (its arithmetic compiled) against its numpy form, on a sheared pair with a
+    flat patch and keypoints at the border: the same depths to the bit."""
+    H, W = 160, 240
+    tex = _texture(H, W + 60, 5, blur=1.0)
+    field = 4.0 + 0.07 * np.arange(H, dtype=float)
+    cols = np.arange(W, dtype=float)
+    left = tex[:, :W].copy()
+    right = np.stack([np.interp(cols + field[y], np.arange(W + 60), tex[y]) for y in range(H)]).astype(np.float32)
+    left[:, 200:] = 90.0
+    fb = 100.0
+    depth = np.broadcast_to((fb / field)[:, None], (H, W)).astype(np.float32).copy()
+    depth[:10] = 0.0  # rows with no depth for the slope
+    rng = np.random.default_rng(6)
+    uv = np.column_stack([rng.uniform(0, W, 300), rng.uniform(0, H, 300)])
+    z0 = fb / (4.0 + 0.07 * uv[:, 1] + rng.normal(0, 0.3, 300))
+    z0[:5] = 0.0
+    args = (left.astype(np.uint8), right.astype(np.uint8), uv, z0, depth, fb)
+    z = refine_point_depth(*args)
+    np.testing.assert_array_equal(z, _point_depth_reference(*args))
+    assert (z != z0).sum() > 100  # most moved
+
+
 def test_phase_bias_bins_the_error_by_the_disparitys_fraction_and_mask_size():
     from perception.stereo.refine import phase_bias
 
