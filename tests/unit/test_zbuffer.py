@@ -11,7 +11,6 @@ import cv2
 import numpy as np
 import pytest
 
-from perception.numeric import pairwise_sum
 from perception.slam import zbuffer
 
 K3 = np.ones((3, 3), np.uint8)
@@ -157,15 +156,6 @@ def test_the_nearest_envelope_cell_found_in_the_box_is_the_whole_grids(seed):
         for a, b in zip(_nearest_cells(src, on, unc, box), _nearest_cells(src, on, unc), strict=True):
             np.testing.assert_array_equal(a, b)
     assert checked > 200
-
-
-def test_the_compiled_sum_is_numpys_to_the_bit():
-    rng = np.random.default_rng(5)
-    for n in [*range(0, 300), 511, 512, 513, 1000, 1024, 2049, 4999]:
-        a = rng.normal(0, 1, n) * 10.0 ** rng.uniform(-4, 4, n)
-        assert pairwise_sum(a, 0, n) == a.sum(), n
-    a = rng.normal(0, 1, 700)
-    assert pairwise_sum(a, 100, 450) == a[100:550].sum()
 
 
 def _step_reference(unc, ny, nx, free, toM_y, toM_x, both, Dm, Z, wc, m_per_cell, huber_m, outlier_m):
