@@ -4,7 +4,8 @@ priors precomputed; memory flat over 2,000 frames, the window bounds it).
     python -m eval.slam_bench [--scenario endurance] [--frames 2000] [--priors gt] [--out DIR] [--set KEY=VALUE ...]
 
 Generates the scenario once into the benchmark cache (or reuses it), runs `bfm slam`'s
-DynamicSLAM over it and samples the process's resident memory every ``--every`` frames. Prints
+DynamicSLAM over its first ``--warm`` frames untimed (the compiled kernels compile or load
+there) and then over it and samples the process's resident memory every ``--every`` frames. Prints
 SLAM frames/s (the per-frame work, images and priors read from disk excluded, as ORB-SLAM's
 figure is quoted), the process's CPU time per frame over the run (all threads, reading included:
 on a shared machine steadier than frames/s, which its load moves) and the cores it kept busy, the
@@ -43,6 +44,7 @@ def slam_bench(
     limit: int | None = None,
     read_ahead: int = 2,
     settings: dict | None = None,
+    warm: int = 20,
 ) -> dict:
     from eval.bench import sequence_for
     from perception.slam.system import DynamicSLAM, SlamConfig, open_priors
@@ -51,9 +53,21 @@ def slam_bench(
     cfg = SlamConfig(**{"imu": imu, **(settings or {})}).resolved()  # a value it refuses: before any work
     seq_dir, reused = sequence_for(scenario, frames, Path(cache), progress)
     seq = fmt.Sequence(seq_dir)
+    n = min(seq.n, limit) if limit else seq.n
+    # a throwaway run over the first frames first: the compiled kernels (numba) are compiled there
+    # (the first run after an install or a change to them: ~30 s) or loaded from their cache, and
+    # not inside the timing
+    t_warm = time.perf_counter()
+    if warm > 0:
+        pre = open_priors(seq, priors)
+        try:
+            DynamicSLAM(seq.meta, cfg, imu=seq.imu()).run(seq, pre, progress=False, read_ahead=0, limit=min(warm, n))
+        finally:
+            if pre is not None:
+                pre.close()
+    t_warm = time.perf_counter() - t_warm
     src = open_priors(seq, priors)
     slam = DynamicSLAM(seq.meta, cfg, imu=seq.imu())
-    n = min(seq.n, limit) if limit else seq.n
     samples = []
     bar = None
     if progress:
@@ -94,6 +108,7 @@ def slam_bench(
         "imu": imu,
         "read_ahead": read_ahead,
         "settings": settings or {},
+        "warm_up": {"frames": min(warm, n) if warm > 0 else 0, "seconds": t_warm},
         "slam_fps": r["fps"],
         "loop_fps_with_reading": n / wall,
         # the work itself, steadier than frames/s on a shared machine: the process's CPU time over
@@ -128,6 +143,12 @@ def main(argv: list[str] | None = None) -> int:
         help="frames read and prepared ahead on two threads (0: all in the SLAM thread; frames/s excludes reading)",
     )
     p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="SlamConfig fields, as `bfm slam --set`")
+    p.add_argument(
+        "--warm",
+        type=int,
+        default=20,
+        help="frames run once, untimed, before the timed run: the compiled kernels are compiled or loaded there",
+    )
     a = p.parse_args(argv)
     from eval.sweep import parse_settings
 
@@ -135,9 +156,8 @@ def main(argv: list[str] | None = None) -> int:
         settings = parse_settings(a.set)
         if "imu" in settings:
             raise ValueError("--set imu: use --imu")
-        r = slam_bench(
-            a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet, a.limit, a.read_ahead, settings
-        )
+        args = (a.scenario, a.frames, a.priors, a.out, a.cache, a.every, a.imu, not a.quiet, a.limit, a.read_ahead)
+        r = slam_bench(*args, settings, a.warm)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -316,3 +316,9 @@ def test_slam_bench_on_a_short_run_writes_strict_json_and_says_its_memory_growth
     r = json.loads(text, parse_constant=lambda c: pytest.fail(f"slam_bench.json holds {c}"))
     assert r["rss_growth_mb_per_1000_frames_second_half"] is None
     assert r["frames"] == 4 and r["cpu_ms_per_frame"] > 0 and 0 < r["cores_busy"] <= os.cpu_count() + 0.5
+    # the untimed warm-up (the compiled kernels compile or load there) leaves the timed run as it was
+    assert r["warm_up"]["frames"] == 4
+    assert bench_main([*argv, "--out", str(tmp_path / "cold"), "--quiet", "--warm", "0"]) == 0
+    assert json.loads((tmp_path / "cold" / "slam_bench.json").read_text())["warm_up"]["frames"] == 0
+    for name in ("trajectory.tum", "targets.csv"):
+        assert (tmp_path / "o" / name).read_bytes() == (tmp_path / "cold" / name).read_bytes()
