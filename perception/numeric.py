@@ -63,3 +63,9 @@ def pairwise_sum(a, lo, n):
             todo[t + 1, 0], todo[t + 1, 1], todo[t + 1, 2] = start, h, d + 1
             t += 2
     return vals[0]
+
+
+@njit(cache=True, nogil=True)
+def huber_weight(a, k):
+    """The Huber weight of a residual of size a >= 0 (threshold k): 1 within k, k / a beyond."""
+    return 1.0 if a <= k else k / max(a, 1e-12)

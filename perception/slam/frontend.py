@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from numba import njit
 
-from perception.numeric import pairwise_sum
+from perception.numeric import huber_weight, pairwise_sum
 from perception.stereo.refine import sample_at
 from sim.geometry import make_T, so3_exp, so3_log
 
@@ -470,6 +470,18 @@ def _se3_log(T):
 
 
 @njit(cache=True, nogil=True)
+def _pixel_error(R, t, P, uv, i, fx, fy, cx, cy):
+    """Point i of P moved by (R, t) into the camera, and its pixel error against uv[i] (inf where
+    the point is not more than 1e-6 m in front)."""
+    x = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2] + t[0]
+    y = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2] + t[1]
+    z = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2] + t[2]
+    if not z > 1e-6:
+        return x, y, z, np.inf, np.inf
+    return x, y, z, fx * x / z + cx - uv[i, 0], fy * y / z + cy - uv[i, 1]
+
+
+@njit(cache=True, nogil=True)
 def _lm_system(P, uv, R, t, fx, fy, cx, cy, huber_px):
     """refine_lm's Gauss-Newton system at (R, t): H = sum w J^T J, g = sum w J^T r over the points
     more than 1 mm in front (J: pixel_jacobian's rows, r: the pixel error, w: Huber on its norm)
@@ -478,14 +490,11 @@ def _lm_system(P, uv, R, t, fx, fy, cx, cy, huber_px):
     cost = 0.0
     J = np.empty((2, 6))
     for i in range(P.shape[0]):
-        x = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2] + t[0]
-        y = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2] + t[1]
-        z = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2] + t[2]
+        x, y, z, ru, rv = _pixel_error(R, t, P, uv, i, fx, fy, cx, cy)
         if not z > 1e-3:
             continue
-        ru, rv = fx * x / z + cx - uv[i, 0], fy * y / z + cy - uv[i, 1]
         n = math.sqrt(ru * ru + rv * rv)
-        w = 1.0 if n <= huber_px else huber_px / max(n, 1e-12)
+        w = huber_weight(n, huber_px)
         iz = 1.0 / z
         xz, yz = x * iz, y * iz
         J[0, 0], J[0, 1], J[0, 2] = fx * iz, 0.0, -fx * xz * iz
@@ -508,16 +517,10 @@ def _lm_cost(P, uv, R, t, fx, fy, cx, cy, huber_px):
     """The Huber cost sum w e^2 of the pixel errors e of the points in front of the camera."""
     cost = 0.0
     for i in range(P.shape[0]):
-        x = R[0, 0] * P[i, 0] + R[0, 1] * P[i, 1] + R[0, 2] * P[i, 2] + t[0]
-        y = R[1, 0] * P[i, 0] + R[1, 1] * P[i, 1] + R[1, 2] * P[i, 2] + t[1]
-        z = R[2, 0] * P[i, 0] + R[2, 1] * P[i, 1] + R[2, 2] * P[i, 2] + t[2]
-        if not z > 1e-6:
-            continue
-        ru, rv = fx * x / z + cx - uv[i, 0], fy * y / z + cy - uv[i, 1]
+        _, _, _, ru, rv = _pixel_error(R, t, P, uv, i, fx, fy, cx, cy)
         e = math.sqrt(ru * ru + rv * rv)
-        if not math.isfinite(e):
-            continue
-        cost += (1.0 if e <= huber_px else huber_px / max(e, 1e-12)) * e * e
+        if math.isfinite(e):  # in front of the camera
+            cost += huber_weight(e, huber_px) * e * e
     return cost
 
 

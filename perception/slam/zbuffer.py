@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numba import njit
 
-from perception.numeric import pairwise_sum
+from perception.numeric import huber_weight, pairwise_sum
 
 
 @njit(cache=True, nogil=True)
@@ -187,11 +187,6 @@ def classify(Z, swept, M, Mz, carvable, Db, margin):
 
 
 @njit(cache=True, nogil=True)
-def _huber(a, k):
-    return 1.0 if a <= k else k / max(a, 1e-12)
-
-
-@njit(cache=True, nogil=True)
 def step_residuals(unc, ny, nx, free, toM_y, toM_x, both, Dm, Z, wc, m_per_cell, huber_m, outlier_m):
     """A fit step's robust means (bodies._fit_at), the numbers numpy gave: the silhouette's
     (dx, dy) (m, camera x right, y down) from each uncovered target cell's offset to its nearest
@@ -209,7 +204,7 @@ def step_residuals(unc, ny, nx, free, toM_y, toM_x, both, Dm, Z, wc, m_per_cell,
             ix, iy = -toM_x[k], -toM_y[k]
         ox[i], oy[i] = float(ix) * m_per_cell, float(iy) * m_per_cell
         rn = math.sqrt(ox[i] * ox[i] + oy[i] * oy[i])
-        w[i] = _huber(rn, huber_m) * (1.0 if rn < outlier_m else 0.0)
+        w[i] = huber_weight(rn, huber_m) * (1.0 if rn < outlier_m else 0.0)
     dx = dy = 0.0
     if n:
         for i in range(n):  # numpy sums along the rows one by one
@@ -227,7 +222,7 @@ def step_residuals(unc, ny, nx, free, toM_y, toM_x, both, Dm, Z, wc, m_per_cell,
         med = p[m // 2] if m % 2 else (p[m // 2 - 1] + p[m // 2]) / 2
         wd, wr, sq = np.empty(m), np.empty(m), np.empty(m)
         for i in range(m):
-            wd[i] = _huber(abs(rd[i] - med), 0.5)
+            wd[i] = huber_weight(abs(rd[i] - med), 0.5)
             wr[i] = wd[i] * rd[i]
             sq[i] = rd[i] * rd[i]
         dz = pairwise_sum(wr, 0, m) / pairwise_sum(wd, 0, m)
