@@ -1,13 +1,15 @@
 """The body fit's inner loop compiled (numba): points in the camera frame drawn into a small grid
-of cells by z-buffer, one-cell holes closed (bodies._Scene.render_cam), and the outline's
-mismatched cells of such a drawing counted (bodies.shape_cost).
+of cells by z-buffer, one-cell holes closed (bodies._Scene.render_cam), the outline's mismatched
+cells of such a drawing counted (bodies.shape_cost), and a fit step's cells and robust means
+(bodies._fit_at: ``classify``, ``step_residuals``).
 
 A fit renders its template a few hundred times a frame; in numpy each drawing took ~220 us, most
 of it the dozen passes over a grid of ~8,000 cells. Here it is one pass over the points and two
 over the cells, and the results are the same numbers: the same floating-point operations in the
-same order (IEEE, no fast-math), the same z-buffer rule and OpenCV's morphology at the border
-(cells outside the grid neither dilate nor erode). tests/unit/test_bodies.py checks them against
-the numpy and OpenCV formulation on random drawings, borders included.
+same order (IEEE, no fast-math; numpy's sums as perception.numeric adds them), the same z-buffer
+rule and OpenCV's morphology at the border (cells outside the grid neither dilate nor erode).
+tests/unit/test_zbuffer.py checks them against the numpy and OpenCV formulation on random
+drawings, borders included.
 """
 
 from __future__ import annotations
