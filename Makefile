@@ -9,6 +9,7 @@ export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 .PHONY: setup demo test bench lint gl-packages test-packages
 
 setup: gl-packages $(VENV)/.installed
+	@$(PY) -m perception.warm
 
 # Debian packages for offscreen OpenGL, installed only when missing and when we are root.
 gl-packages:

@@ -322,3 +322,23 @@ def test_slam_bench_on_a_short_run_writes_strict_json_and_says_its_memory_growth
     assert json.loads((tmp_path / "cold" / "slam_bench.json").read_text())["warm_up"]["frames"] == 0
     for name in ("trajectory.tum", "targets.csv"):
         assert (tmp_path / "o" / name).read_bytes() == (tmp_path / "cold" / name).read_bytes()
+
+
+def test_the_warm_up_compiles_every_kernel_a_slam_run_uses(seq_dir, tmp_path):
+    """`python -m perception.warm` (make setup runs it) leaves nothing for a SLAM run to compile:
+    with a fresh numba cache, the run after it adds no compiled kernel to the cache."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+
+    def run(*args):
+        r = subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env)
+        assert r.returncode == 0, r.stderr
+        return sorted(p.name for p in (tmp_path / "numba").rglob("*.nbc"))
+
+    warmed = run("-m", "perception.warm")
+    assert len(warmed) > 20
+    slam = ["-m", "sim.cli", "slam", "--seq", str(seq_dir), "--out", str(tmp_path / "run"), "--quiet"]
+    assert run(*slam) == warmed
