@@ -11,7 +11,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def block_sum(a, lo, n):
     """numpy's sum of a block of at most 128 values: eight running sums when there are eight."""
     if n < 8:
@@ -32,7 +32,7 @@ def block_sum(a, lo, n):
     return s
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def pairwise_sum(a, lo, n):
     """numpy's sum of a[lo:lo + n], the same float to the bit: its pairwise summation halves a run
     of more than 128 values (the first half a multiple of 8) and adds the halves' sums. Without
@@ -65,7 +65,7 @@ def pairwise_sum(a, lo, n):
     return vals[0]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def huber_weight(a, k):
     """The Huber weight of a residual of size a >= 0 (threshold k): 1 within k, k / a beyond."""
     return 1.0 if a <= k else k / max(a, 1e-12)

@@ -204,7 +204,7 @@ def _warped_lk(
 
 # _warped_lk's arithmetic compiled (the images are sampled by OpenCV's remap between), the same
 # numbers as its numpy form (numpy's sums along each window's row: perception.numeric)
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _lk_prepare(big, warp, radius):
     """Per point, from its previous window one pixel larger (big, float32 (N, side, side)) and its
     warp (N, 2, 2): the window (ref), the current image's gradient through the warp (jx, jy: the
@@ -242,7 +242,7 @@ def _lk_prepare(big, warp, radius):
     return ref, jx, jy, hxx, hxy, hyy, ok, safe, wx, wy
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _lk_at(p, act, wx, wy):
     """Where the moving points' windows fall in the current image: p + the warped offsets."""
     n, M = len(act), wx.shape[1]
@@ -255,7 +255,7 @@ def _lk_at(p, act, wx, wy):
     return x, y
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _lk_step(sampled, act, ref, jx, jy, hxx, hxy, hyy, safe, p):
     """One Gauss-Newton step of the moving points from their windows sampled in the current image
     (float32 (len(act), M)): p moves in place; the points whose step was at least 0.01 px (OpenCV's
@@ -378,7 +378,7 @@ def refine_lm(K, P, uv, T, iters: int = 10, huber_px: float = 1.5, prior: tuple 
     return _lm(P, uv, np.ascontiguousarray(T, np.float64), *cam, int(iters), Tp, info, prior is not None)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _lm(P, uv, T, fx, fy, cx, cy, huber_px, iters, Tp, info, has_prior):
     """refine_lm compiled, each step as numpy took it."""
     lam = 1e-3
@@ -407,7 +407,7 @@ def _lm(P, uv, T, fx, fy, cx, cy, huber_px, iters, Tp, info, has_prior):
     return T
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _inv_T(T):
     out = np.eye(4)
     R = T[:3, :3].T.copy()
@@ -416,12 +416,12 @@ def _inv_T(T):
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _skew3(a):
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _V(phi):
     """V(phi) of SE(3) (_left_jacobian)."""
     th = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
@@ -431,7 +431,7 @@ def _V(phi):
     return np.eye(3) + (1 - math.cos(th)) / th * A + (th - math.sin(th)) / th * (A @ A)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _se3_exp(xi):
     """se3_exp compiled: (rho, phi) -> 4x4."""
     T = np.eye(4)
@@ -446,7 +446,7 @@ def _se3_exp(xi):
     return T
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _se3_log(T):
     """se3_log compiled (sim.geometry.so3_log's rotation vector, robust near pi)."""
     R = T[:3, :3]
@@ -469,7 +469,7 @@ def _se3_log(T):
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _pixel_error(R, t, P, uv, i, fx, fy, cx, cy):
     """Point i of P moved by (R, t) into the camera, and its pixel error against uv[i] (inf where
     the point is not more than 1e-6 m in front)."""
@@ -481,7 +481,7 @@ def _pixel_error(R, t, P, uv, i, fx, fy, cx, cy):
     return x, y, z, fx * x / z + cx - uv[i, 0], fy * y / z + cy - uv[i, 1]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _lm_system(P, uv, R, t, fx, fy, cx, cy, huber_px):
     """refine_lm's Gauss-Newton system at (R, t): H = sum w J^T J, g = sum w J^T r over the points
     more than 1 mm in front (J: pixel_jacobian's rows, r: the pixel error, w: Huber on its norm)
@@ -512,7 +512,7 @@ def _lm_system(P, uv, R, t, fx, fy, cx, cy, huber_px):
     return H, g, cost
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _lm_cost(P, uv, R, t, fx, fy, cx, cy, huber_px):
     """The Huber cost sum w e^2 of the pixel errors e of the points in front of the camera."""
     cost = 0.0

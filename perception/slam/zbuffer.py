@@ -22,7 +22,7 @@ from numba import njit
 from perception.numeric import huber_weight, pairwise_sum
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _draw(Pc, shift, fx, fy, cx, cy, x0, y0, g, hc, wc, far_first):
     """The z-buffer of the points Pc + shift (camera frame, m) on the (hc, wc) grid whose cell
     (0, 0) starts at pixel (x0, y0) and is g px wide: the nearest depth per cell, inf where none,
@@ -61,7 +61,7 @@ def _draw(Pc, shift, fx, fy, cx, cy, x0, y0, g, hc, wc, far_first):
     return Z, r0, r1 + 1, c0, c1 + 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _closed(C, r0, r1, c0, c1):
     """C closed by a 3x3 square (dilation, then erosion), cells outside the grid ignored; C is
     empty outside rows r0:r1, columns c0:c1."""
@@ -100,7 +100,7 @@ def _closed(C, r0, r1, c0, c1):
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def render(Pc, shift, fx, fy, cx, cy, x0, y0, g, hc, wc, far_first):
     """_draw's grid with its one-cell holes (closed, not drawn) given the nearest depth round them
     (as float32, OpenCV's erosion of the grid with 1e6 where nothing was drawn)."""
@@ -120,14 +120,14 @@ def render(Pc, shift, fx, fy, cx, cy, x0, y0, g, hc, wc, far_first):
     return Z
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def covered(Pc, shift, fx, fy, cx, cy, x0, y0, g, hc, wc, far_first):
     """The cells _draw covers, its one-cell holes closed."""
     Z, r0, r1, c0, c1 = _draw(Pc, shift, fx, fy, cx, cy, x0, y0, g, hc, wc, far_first)
     return _closed(np.isfinite(Z), r0, r1, c0, c1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def mismatched(Z, M, carvable, Db, margin):
     """The outline's mismatched cells of a drawing Z: target cells (M) it leaves uncovered, and
     covered cells where the camera sees more than ``margin`` m past it (carvable, Db)."""
@@ -143,7 +143,7 @@ def mismatched(Z, M, carvable, Db, margin):
     return bad
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def classify(Z, swept, M, Mz, carvable, Db, margin):
     """The cells of one fit step on a drawing Z (bodies._fit_at), each kind's flat indices in
     row-major order (as numpy's boolean indexing gives them): the envelope E (Z finite, or the
@@ -188,7 +188,7 @@ def classify(Z, swept, M, Mz, carvable, Db, margin):
     return src, on[:n_on], unc[:n_unc], free[:n_free], both[:n_both], touched, (r0, r1, c0, c1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def step_residuals(unc, ny, nx, free, toM_y, toM_x, both, Dm, Z, wc, m_per_cell, huber_m, outlier_m):
     """A fit step's robust means (bodies._fit_at), the numbers numpy gave: the silhouette's
     (dx, dy) (m, camera x right, y down) from each uncovered target cell's offset to its nearest

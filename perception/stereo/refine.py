@@ -431,7 +431,7 @@ if __name__ == "__main__":
 
 # refine_point_depth's arithmetic compiled (OpenCV's remap samples between), the same numbers as
 # its numpy form (numpy's float32 sums along each window's row: perception.numeric)
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _window_gradient(big):
     """From windows one pixel larger (float32 (N, side, side)): the windows, their d/du (central
     differences, float32) and its sum of squares per window."""
@@ -453,7 +453,7 @@ def _window_gradient(big):
     return ref, g, h
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _right_window(q, act, d, slope, dx, dy):
     """Where the moving points' windows fall in the right image: shifted by their disparity d and
     sheared by the disparity's slope down the rows."""
@@ -467,7 +467,7 @@ def _right_window(q, act, d, slope, dx, dy):
     return x, y
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _disparity_step(sampled, act, ref, g, h, d):
     """One Gauss-Newton step of the moving points' disparities d (in place) from their right
     windows (float32); returns the points whose step was at least 0.01 px."""

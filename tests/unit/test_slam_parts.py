@@ -463,6 +463,15 @@ def test_the_compiled_warped_lk_gives_its_numpy_forms_numbers():
         np.testing.assert_array_equal(ok, ok_ref)
         np.testing.assert_array_equal(p, p_ref)
         assert 50 < ok.sum() < 300  # some flat windows left out
+    # a degenerate warp (no inverse) divides by zero as numpy does, without raising: that point
+    # is not followed, the others are as before
+    bad = warp.copy()
+    bad[0] = 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p, ok = fe._warped_lk(prev, cur, uv0, uv1, bad, 4)
+        p_ref, ok_ref = _warped_lk_reference(prev, cur, uv0, uv1, bad, 4)
+    assert not ok[0] and not ok_ref[0]
+    np.testing.assert_array_equal(p, p_ref)
 
 
 def test_warped_klt_follows_a_growing_patch_without_overshoot():
