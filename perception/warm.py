@@ -8,7 +8,7 @@ The first SLAM run after an install, or after a kernel changed, would otherwise 
 dtypes SLAM hands them:
 
 - the pose's Levenberg-Marquardt, with and without the IMU prior;
-- the warped Lucas-Kanade and the keypoints' stereo match;
+- the flow-guided association, the warped Lucas-Kanade and the keypoints' stereo match;
 - a body fit: screened headings, a swept envelope, the outline's cost, and a planar depth.
 
 When the kernels are already cached it takes about a second.
@@ -41,6 +41,9 @@ def warm() -> float:
     tex = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 1.5).astype(np.uint8)
     uv0 = rng.uniform(30, [290, 210], (40, 2))
     fe.klt_refine(tex, tex, uv0, uv0 + 0.3, warp=np.tile(np.eye(2), (40, 1, 1)))
+    desc = rng.integers(0, 256, (40, 32), dtype=np.uint8)
+    feats = fe.Features(uv0, desc, np.full(40, 20.0), np.zeros(40, np.int64))
+    fe.flow_matches(feats, feats, np.zeros((240, 320, 2), np.float32))
     depth = np.full(tex.shape, 20.0, np.float32)
     refine_point_depth(tex, tex, uv0, np.full(40, 20.0), depth, 40.0)
     # a body fit: a box's surface voxels (and a few swept ones) seen from 20 m

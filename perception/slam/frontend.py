@@ -77,21 +77,56 @@ def flow_matches(prev: Features, cur: Features, flow: np.ndarray, radius: float 
     uv = pred[idx].copy()
     cur_idx = np.full(len(idx), -1)
     if len(cur.uv) and len(idx):
-        from scipy.spatial import cKDTree
-
-        cand = cKDTree(cur.uv).query_ball_point(uv, radius)
-        counts = np.fromiter((len(c) for c in cand), np.int64, len(cand))
-        if counts.sum():
-            n = np.repeat(np.arange(len(idx)), counts)  # one row per (prediction, candidate) pair
-            c = np.concatenate([np.asarray(x, np.int64) for x in cand if x])
-            ham = _POPCOUNT[np.bitwise_xor(cur.desc[c], prev.desc[idx[n]])].sum(1)
-            # per prediction the candidate of least Hamming distance, the lowest index on a tie
-            o = np.lexsort((c, ham, n))
-            first = o[np.r_[True, n[o][1:] != n[o][:-1]]]
-            best = first[ham[first] <= max_hamming]
-            uv[n[best]] = cur.uv[c[best]]
-            cur_idx[n[best]] = c[best]
+        cur_uv = np.ascontiguousarray(cur.uv, np.float64)
+        desc_pred, desc_cur = np.ascontiguousarray(prev.desc[idx]), np.ascontiguousarray(cur.desc)
+        best, ham = _snap(uv, cur_uv, desc_pred, desc_cur, float(radius), _POPCOUNT)
+        hit = (best >= 0) & (ham <= max_hamming)
+        uv[hit] = cur_uv[best[hit]]
+        cur_idx[hit] = best[hit]
     return idx, uv, cur_idx
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _snap(pred, cur_uv, desc_pred, desc_cur, radius, popcount):
+    """Per prediction, the keypoint within ``radius`` px (squared distance <= radius^2, as
+    scipy's ball query had it) of least Hamming distance to its descriptor, the lowest index on a
+    tie, and that distance; -1 where none is that near. The keypoints are bucketed on a grid of
+    radius-wide cells: one within the radius lies in the prediction's cell or a neighbour."""
+    n, m = pred.shape[0], cur_uv.shape[0]
+    best = np.full(n, -1, np.int64)
+    ham = np.full(n, 1 << 30, np.int64)
+    if m == 0:
+        return best, ham
+    x0, y0 = cur_uv[:, 0].min(), cur_uv[:, 1].min()
+    gw = int((cur_uv[:, 0].max() - x0) / radius) + 1
+    gh = int((cur_uv[:, 1].max() - y0) / radius) + 1
+    cell = np.empty(m, np.int64)
+    for j in range(m):
+        cell[j] = int((cur_uv[j, 1] - y0) / radius) * gw + int((cur_uv[j, 0] - x0) / radius)
+    order = np.argsort(cell, kind="mergesort")  # by cell, then index
+    start = np.zeros(gw * gh + 1, np.int64)
+    for j in range(m):
+        start[cell[j] + 1] += 1
+    for c in range(gw * gh):
+        start[c + 1] += start[c]
+    r2 = radius * radius
+    for i in range(n):
+        cx = int(math.floor((pred[i, 0] - x0) / radius))
+        cy = int(math.floor((pred[i, 1] - y0) / radius))
+        for yy in range(max(cy - 1, 0), min(cy + 2, gh)):
+            for xx in range(max(cx - 1, 0), min(cx + 2, gw)):
+                c = yy * gw + xx
+                for t in range(start[c], start[c + 1]):
+                    j = order[t]
+                    dx, dy = pred[i, 0] - cur_uv[j, 0], pred[i, 1] - cur_uv[j, 1]
+                    if dx * dx + dy * dy > r2:
+                        continue
+                    h = 0
+                    for b in range(desc_cur.shape[1]):
+                        h += popcount[desc_cur[j, b] ^ desc_pred[i, b]]
+                    if h < ham[i] or (h == ham[i] and j < best[i]):
+                        ham[i], best[i] = h, j
+    return best, ham
 
 
 def flow_jacobian(flow: np.ndarray, uv: np.ndarray, step_px: float = 2.0, jump_px: float = 0.05) -> np.ndarray:

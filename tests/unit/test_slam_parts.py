@@ -136,6 +136,50 @@ def test_flow_matches_follow_the_flow_and_snap_to_keypoints():
     np.testing.assert_allclose(uv, uv0 + [3.3, -1.8])
 
 
+def _flow_matches_reference(prev, cur, flow, radius=2.5, max_hamming=64):
+    """flow_matches' numpy / scipy form (session 35): a k-d tree's ball query, then a lexsort."""
+    from scipy.spatial import cKDTree
+
+    pred = prev.uv + fe.sample_flow(flow, prev.uv)
+    H, W = flow.shape[:2]
+    idx = np.flatnonzero((pred[:, 0] >= 0) & (pred[:, 0] <= W - 1) & (pred[:, 1] >= 0) & (pred[:, 1] <= H - 1))
+    uv, cur_idx = pred[idx].copy(), np.full(len(idx), -1)
+    cand = cKDTree(cur.uv).query_ball_point(uv, radius)
+    counts = np.array([len(c) for c in cand], np.int64)
+    if counts.sum():
+        n = np.repeat(np.arange(len(idx)), counts)
+        c = np.concatenate([np.asarray(x, np.int64) for x in cand if x])
+        ham = fe._POPCOUNT[np.bitwise_xor(cur.desc[c], prev.desc[idx[n]])].sum(1)
+        o = np.lexsort((c, ham, n))
+        first = o[np.r_[True, n[o][1:] != n[o][:-1]]]
+        best = first[ham[first] <= max_hamming]
+        uv[n[best]], cur_idx[n[best]] = cur.uv[c[best]], c[best]
+    return idx, uv, cur_idx
+
+
+def test_the_compiled_flow_matches_are_the_ball_querys():
+    """flow_matches' grid of radius-wide cells finds what scipy's k-d tree ball query found, the
+    radius itself included: keypoints and predictions on a half-pixel lattice put many candidates
+    exactly 2.5 px away, and repeated descriptors make ties of the Hamming distance."""
+    rng = np.random.default_rng(14)
+    flow = np.zeros((101, 101, 2), np.float32)
+    for _ in range(100):
+        m, n = int(rng.integers(1, 400)), int(rng.integers(1, 300))
+        cu = rng.uniform(0, 100, (m, 2))
+        cu[: m // 3] = np.round(cu[: m // 3] * 2) / 2
+        desc_c = rng.integers(0, 256, (m, 32), dtype=np.uint8)
+        desc_c[::5] = desc_c[0]
+        pu = np.round(rng.uniform(-2, 102, (n, 2)) * 2) / 2  # some outside the image
+        desc_p = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+        desc_p[::7] = desc_c[0]
+        prev = fe.Features(pu, desc_p, np.ones(n), np.zeros(n, np.int64))
+        cur = fe.Features(cu, desc_c, np.ones(m), np.zeros(m, np.int64))
+        for limit in (64, 128):
+            got = fe.flow_matches(prev, cur, flow, max_hamming=limit)
+            for a, b in zip(got, _flow_matches_reference(prev, cur, flow, max_hamming=limit), strict=True):
+                np.testing.assert_array_equal(a, b)
+
+
 def test_flow_matches_pick_the_least_hamming_candidate_and_respect_the_limit():
     """Three keypoints within the radius of one prediction: the one of least Hamming distance wins,
     the lower index on a tie; a prediction whose only candidate is too far in Hamming keeps the
