@@ -139,8 +139,8 @@ def write_png(path: Path, image: np.ndarray, compression: int = 1) -> None:
 def read_png(path: Path, dtype: type | None = None, channels: int | None = None) -> np.ndarray:
     """Read a PNG written by :func:`write_png` (RGB order for colour images). An 8-bit RGB image
     asked for as such (the cameras') is decoded by libspng (pyspng): the same pixels as OpenCV's
-    libpng, in 6 ms against 10.6 for a 640x480 frame with OpenCV's colour swap (SLAM reads two a
-    frame, on the core its stereo needs)."""
+    libpng, in about 60 % of the time with OpenCV's colour swap (a throwaway timing, session 36;
+    SLAM reads two a frame, on the core its stereo needs)."""
     if not Path(path).exists():
         raise FormatError(f"{path}: file missing")
     if dtype is np.uint8 and channels == 3:

@@ -404,8 +404,8 @@ def refine_lm(K, P, uv, T, iters: int = 10, huber_px: float = 1.5, prior: tuple 
     """Levenberg-Marquardt on SE(3), left-perturbation T <- Exp(xi) T, Huber-weighted pixel errors.
     ``prior``: optional (T_prior, information 6x6 on (rho, phi)) pulling the pose towards T_prior
     (the IMU prediction). Compiled (``_lm``): the normal equations and the cost summed point by
-    point; against its numpy form (2N x 6 products) the pose agrees to ~1e-10, 11x faster without
-    a prior (tests/unit/test_slam_parts.py)."""
+    point; against its numpy form (2N x 6 products) the pose agrees to 1e-9
+    (tests/unit/test_slam_parts.py)."""
     P, uv = np.ascontiguousarray(P, np.float64), np.ascontiguousarray(uv, np.float64)
     cam = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(huber_px))
     Tp, info = (np.eye(4), np.zeros((6, 6))) if prior is None else prior

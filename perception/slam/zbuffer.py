@@ -3,8 +3,8 @@ of cells by z-buffer, one-cell holes closed (bodies._Scene.render_cam), the outl
 cells of such a drawing counted (bodies.shape_cost), and a fit step's cells and robust means
 (bodies._fit_at: ``classify``, ``step_residuals``).
 
-A fit renders its template a few hundred times a frame; in numpy each drawing took ~220 us, most
-of it the dozen passes over a grid of ~8,000 cells. Here it is one pass over the points and two
+A fit renders its template a few hundred times a frame; in numpy most of a drawing's time went
+to the dozen passes over a grid of ~8,000 cells. Here it is one pass over the points and two
 over the cells, and the results are the same numbers: the same floating-point operations in the
 same order (IEEE, no fast-math; numpy's sums as perception.numeric adds them), the same z-buffer
 rule and OpenCV's morphology at the border (cells outside the grid neither dilate nor erode).
