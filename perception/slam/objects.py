@@ -16,7 +16,8 @@ rigid-body centre) and corrected by the learned per-class offsets (shapes.py); t
 whole body fitted to the mask (bodies.py). Filtered per track by a constant-velocity Kalman
 filter (velocity zero while the target is static; a body fit is trusted more across the viewing
 ray than along it); the filter's velocity is the target's velocity. The global map gets the
-states smoothed backwards over a fixed lag (LagSmoother, RTS).
+states smoothed backwards over a fixed lag (LagSmoother, RTS), and a parked target the place its
+settled heading's body fits triangulate, all of them at once (StaticLandmarks).
 """
 
 from __future__ import annotations
@@ -375,6 +376,79 @@ class LagSmoother:
                 if "C" in e:
                     e["C"] = R6 @ e["C"] @ R6.T
                     e["x_next_pred"] = R6 @ e["x_next_pred"]
+
+
+class StaticLandmarks:
+    """A parked target's place in the global map from all its body fits at once, each weighted by
+    a covariance tight across its viewing ray (``across_sigma_m``) and the fit's own along it.
+
+    The filter claims BODY_SIGMA_M (1 m) across the ray: its fits' errors across are correlated
+    from frame to frame, and a causal filter that believed them would refuse the next fit after a
+    heading changes. The map's place of a target held static is one point for all its rows (the
+    smoother's landmark), and there the fits' rays, turning as the agent passes, triangulate it:
+    across a ray a fit errs by ~0.2-0.3 m whatever its heading, where a wrong heading moves it
+    along the ray by metres, and the stereo's depth errs by metres 70 m away. The weighted least
+    squares of a stretch's fits, sum(W) p = sum(W z) with W the inverse covariance, keeps only
+    the sums, so a stretch costs a 3x3 and a 3-vector and its rows' indices. A stretch is one
+    track's consecutive static rows: it ends when the target moves or its track starts again,
+    and a fit of another heading (turned round, mirrored, searched again) starts its sums afresh
+    while its rows stay in it, as the smoother gives a held track's rows the place its last
+    fits say. A stretch with fewer than ``min_fits`` fits of its heading is left to the smoother.
+    """
+
+    def __init__(self, across_sigma_m: float, min_fits: int = 3):
+        self.across_var = float(across_sigma_m) ** 2
+        self.min_fits = min_fits
+        self.open: dict[int, dict] = {}
+        self.closed: list[dict] = []
+
+    def add(
+        self, tid: int, row: int, z: np.ndarray, cov: np.ndarray | None, ray: np.ndarray | None, yaw: float | None
+    ) -> None:
+        """A static row of track ``tid`` and its measurement ``z`` (world); ``cov``: the filter's
+        covariance of a body fit seen along ``ray`` (camera to centre), whose along-ray variance
+        is kept and whose across-ray one becomes ``across_sigma_m``; None (no body fit, a
+        centroid): the row takes the stretch's place but its measurement adds nothing. ``yaw``:
+        the heading the fit was made with (None: still searched, and the fit adds nothing). A
+        fit of another heading than the stretch's starts its sums again, its rows kept: the
+        earlier fits placed a body turned another way."""
+        s = self.open.setdefault(tid, {"rows": [], "W": np.zeros((3, 3)), "Wz": np.zeros(3), "fits": 0, "yaw": None})
+        s["rows"].append(row)
+        if cov is None or ray is None or yaw is None:
+            return
+        if s["yaw"] is None or abs(np.angle(np.exp(1j * (yaw - s["yaw"])))) > 1e-6:
+            s["W"], s["Wz"], s["fits"], s["yaw"] = np.zeros((3, 3)), np.zeros(3), 0, yaw
+        u = ray / max(float(np.linalg.norm(ray)), 1e-9)
+        along = float(u @ cov @ u)
+        # the inverse of across_var (I - u u^T) + along u u^T
+        W = (np.eye(3) - np.outer(u, u)) / self.across_var + np.outer(u, u) / along
+        s["W"] += W
+        s["Wz"] += W @ z
+        s["fits"] += 1
+
+    def close(self, tid: int) -> None:
+        s = self.open.pop(tid, None)
+        if s is not None and s["fits"] >= self.min_fits:
+            self.closed.append(s)
+
+    def drop(self, tid: int) -> None:
+        """Track ``tid``'s open stretch is not of its target (a young track started again)."""
+        self.open.pop(tid, None)
+
+    def transform(self, R: np.ndarray) -> None:
+        """The world frame turned by R (3x3)."""
+        for s in [*self.open.values(), *self.closed]:
+            s["W"] = R @ s["W"] @ R.T
+            s["Wz"] = R @ s["Wz"]
+
+    def solve(self) -> list[tuple[list[int], np.ndarray]]:
+        """Every stretch of at least ``min_fits`` fits (the open ones closed): its rows and its
+        place. The stretches are emptied."""
+        for tid in list(self.open):
+            self.close(tid)
+        out = [(s["rows"], np.linalg.solve(s["W"], s["Wz"])) for s in self.closed]
+        self.closed = []
+        return out
 
 
 def boxes_overlap(a: tuple | None, b: tuple | None) -> bool:

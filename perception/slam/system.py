@@ -63,6 +63,7 @@ from perception.slam.objects import (
     CHI2_3DOF_999,
     CVFilter,
     LagSmoother,
+    StaticLandmarks,
     Tracker,
     boxes_overlap,
     centroid,
@@ -482,6 +483,24 @@ class SlamConfig:
     # 0.446 / 0.592 m. With the gate on the tightened noise too (a throwaway patch): 0.437 / 0.604
     # m, and 222 measurements gated against 109 (README)
     body_disparity_scale: float = 0.5
+    # a parked target's place in the map (targets.csv) from all the body fits of its settled
+    # heading at once, each with this noise across its viewing ray (m) and its own along it
+    # (objects.StaticLandmarks): as the agent passes, the rays turn and triangulate the place,
+    # where each fit errs by metres along its ray (the stereo 70 m away, a heading's body placed
+    # too deep or too shallow) and by ~0.2-0.3 m across it (GT priors, phase 0, parked targets'
+    # rows: 0.22-0.26 m RMS across at every range, a throwaway script over the runs' targets.csv).
+    # The filter keeps BODY_SIGMA_M across (1 m; its gate, its heading checks and the online
+    # estimate are as before): with 0.3 m in the filter itself (a throwaway field) the gate refused
+    # a parked truck's fits after its heading changed (urban seed 11, IDF1 0.890 -> 0.851).
+    # Session 37, GT priors, phase 0 (`python -m eval.sweep --seqs runs/evalset/* runs/holdout/*
+    # --set landmark_across_sigma_m=S`), target RMSE median / mean 0.392 / 0.561 m without, S =
+    # 0.15 / 0.2 / 0.3 / 0.5: 0.378 / 0.536, 0.380 / 0.529, 0.381 / 0.525, 0.382 / 0.523 m
+    # (air-threat seed 11's hovering helicopter at 85-141 m, its rays turning 15 deg: the run
+    # 0.895 -> 0.502 m; seed 13 1.428 -> 1.001; no sequence worse by more than 0.02 m). Without
+    # the settled-heading rule (every fit of a stretch summed, a throwaway version): 0.381 / 0.576
+    # m, convoy seed 14's parked tank 0.32 -> 1.81 m (44 fits of a heading turned round later, 2.5
+    # m short). 0 = the smoother's place
+    landmark_across_sigma_m: float = 0.3
     # a mask cut by the image border whose body fit fails: its centroid still measures the target
     # (True), or the track takes nothing from it and keeps its vote (False). A target entering the
     # view shows a sliver whose centroid is metres off (convoy seed 14: a truck's first 48 px at
@@ -658,6 +677,7 @@ class SlamConfig:
             "heading_shape_range_m",
             "rebase_var",
             "rotation_depth_m",
+            "landmark_across_sigma_m",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0 turns it off), got {getattr(self, name)}")
@@ -748,6 +768,8 @@ class DynamicSLAM:
         self.rows = RowLog()
         self.reids = 0  # tracks taken up again after a loss (_reidentify)
         self.smoother = LagSmoother(self.cfg.target_lag) if self.cfg.target_lag > 0 else None
+        across = self.cfg.landmark_across_sigma_m
+        self.landmarks = StaticLandmarks(across) if across > 0 and self.smoother is not None else None
         self.map_pts: list[np.ndarray] = []
         self.imu_on = self.cfg.imu != "off"
         noise = meta.raw.get("imu_noise", {})
@@ -830,6 +852,8 @@ class DynamicSLAM:
                 t.filter.P = R6 @ t.filter.P @ R6.T
         if self.smoother is not None:
             self.smoother.transform(np.kron(np.eye(2), A[:3, :3]))
+        if self.landmarks is not None:
+            self.landmarks.transform(A[:3, :3])
         self.rows.rotate(A[:3, :3])
         self.map_pts = [P @ A[:3, :3].T for P in self.map_pts]
 
@@ -1509,6 +1533,12 @@ class DynamicSLAM:
             far = rng > 0 and float(np.linalg.norm(p - self.X[-1][:3, 3])) > rng
             self.rows.append([k, self.t_ns[k], track.id, track.class_id, *p, *v, moving], far=far)
             track.young_rows = track.young_rows + [len(self.rows) - 1] if track.hits < cfg.min_hits else []
+            if self.landmarks is not None:
+                if tests and not moving:
+                    ray = None if fit is None else c - self.X[-1][:3, 3]
+                    self.landmarks.add(track.id, len(self.rows) - 1, c, cov, ray, track.yaw)
+                else:
+                    self.landmarks.close(track.id)
             if self.smoother is not None:
                 hold = cfg.static_lag if (tests and not moving) else 0
                 for row, x in self.smoother.add(track.id, len(self.rows) - 1, track.filter, hold):
@@ -1567,6 +1597,8 @@ class DynamicSLAM:
         self.rows.drop(track.young_rows)
         if self.smoother is not None:
             self.smoother.hist.pop(track.id, None)
+        if self.landmarks is not None:
+            self.landmarks.drop(track.id)
         track.filter, track.hits, track.young_rows = None, 0, []
         self.restarted += 1
 
@@ -1882,6 +1914,10 @@ class DynamicSLAM:
         if self.smoother is not None:
             for row, x in self.smoother.flush():
                 self.rows.f[row] = x
+        if self.landmarks is not None:
+            for rows, p in self.landmarks.solve():
+                self.rows.f[rows, :3] = p
+                self.rows.f[rows, 3:] = 0.0
         fmt.write_tum(out / "trajectory.tum", np.array(self.t_ns, np.int64), np.array(self.X))
         rows = []
         for r in self.rows.all():  # class by vote over the whole track

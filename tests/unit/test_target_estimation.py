@@ -647,7 +647,14 @@ def test_target_filter_settings_are_checked():
     ):
         with pytest.raises(ValueError, match=name):
             SlamConfig(**{name: 0.0}).resolved()
-    negative = ("static_lag", "flip_views", "flip_margin", "reflect_margin", "reflect_min_range_m")
+    negative = (
+        "static_lag",
+        "landmark_across_sigma_m",
+        "flip_views",
+        "flip_margin",
+        "reflect_margin",
+        "reflect_min_range_m",
+    )
     for name in (*negative, "research_growth", "research_growth_tank"):
         with pytest.raises(ValueError, match=name):
             SlamConfig(**{name: -1}).resolved()
