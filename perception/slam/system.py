@@ -496,7 +496,10 @@ class SlamConfig:
     # --set landmark_across_sigma_m=S`), target RMSE median / mean 0.392 / 0.561 m without, S =
     # 0.15 / 0.2 / 0.3 / 0.5: 0.378 / 0.536, 0.380 / 0.529, 0.381 / 0.525, 0.382 / 0.523 m
     # (air-threat seed 11's hovering helicopter at 85-141 m, its rays turning 15 deg: the run
-    # 0.895 -> 0.502 m; seed 13 1.428 -> 1.001; no sequence worse by more than 0.02 m). Without
+    # 0.895 -> 0.502 m; seed 13 1.428 -> 1.001; no sequence worse by more than 0.02 m). Over the
+    # four phases (`python -m eval.draws ... --draw heading_phase_deg=0,7.5,15,22.5 [--priors
+    # learned-s18] [--set landmark_across_sigma_m=0]`): GT priors 0.434 / 0.582 -> 0.439 / 0.549 m
+    # (every draw's mean lower), learned priors 0.568 / 0.700 (session 35) -> 0.537 / 0.691 m. Without
     # the settled-heading rule (every fit of a stretch summed, a throwaway version): 0.381 / 0.576
     # m, convoy seed 14's parked tank 0.32 -> 1.81 m (44 fits of a heading turned round later, 2.5
     # m short). 0 = the smoother's place
