@@ -386,8 +386,8 @@ class StaticLandmarks:
     from frame to frame, and a causal filter that believed them would refuse the next fit after a
     heading changes. The map's place of a target held static is one point for all its rows (the
     smoother's landmark), and there the fits' rays, turning as the agent passes, triangulate it:
-    across a ray a fit errs by ~0.2-0.3 m whatever its heading, where a wrong heading moves it
-    along the ray by metres, and the stereo's depth errs by metres 70 m away. The weighted least
+    across a ray a fit errs by ~0.2-0.3 m, where a wrong heading moves it along the ray by metres,
+    and the stereo's depth errs by metres 70 m away. The weighted least
     squares of a stretch's fits, sum(W) p = sum(W z) with W the inverse covariance, keeps only
     the sums, so a stretch costs a 3x3 and a 3-vector and its rows' indices. A stretch is one
     track's consecutive static rows: it ends when the target moves or its track starts again,

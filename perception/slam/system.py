@@ -502,7 +502,7 @@ class SlamConfig:
     # (every draw's mean lower), learned priors 0.568 / 0.700 (session 35) -> 0.537 / 0.691 m. Without
     # the settled-heading rule (every fit of a stretch summed, a throwaway version): 0.381 / 0.576
     # m, convoy seed 14's parked tank 0.32 -> 1.81 m (44 fits of a heading turned round later, 2.5
-    # m short). 0 = the smoother's place
+    # m short). 0 = the smoother's place; target_lag 0 (the map is the causal filter's) turns it off too
     landmark_across_sigma_m: float = 0.3
     # a mask cut by the image border whose body fit fails: its centroid still measures the target
     # (True), or the track takes nothing from it and keeps its vote (False). A target entering the
