@@ -488,7 +488,7 @@ class SlamConfig:
     # (objects.StaticLandmarks): as the agent passes, the rays turn and triangulate the place,
     # where each fit errs by metres along its ray (the stereo 70 m away, a heading's body placed
     # too deep or too shallow) and by ~0.2-0.3 m across it (GT priors, phase 0, parked targets'
-    # rows: 0.22-0.26 m RMS across at every range, a throwaway script over the runs' targets.csv).
+    # rows: 0.21-0.26 m RMS across at every range, a throwaway script over the runs' targets.csv).
     # The filter keeps BODY_SIGMA_M across (1 m; its gate, its heading checks and the online
     # estimate are as before): with 0.3 m in the filter itself (a throwaway field) the gate refused
     # a parked truck's fits after its heading changed (urban seed 11, IDF1 0.890 -> 0.851).
